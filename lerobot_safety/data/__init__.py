@@ -1,0 +1,25 @@
+"""Safety datasets: schema, frame-by-frame writer, recording from simulation, trajectory splits."""
+
+from lerobot_safety.data.schema import (
+    ENV_STATE_KEY,
+    FAILURE_KEY,
+    MODALITIES,
+    check_safety_dataset_features,
+    image_key,
+    safety_features,
+)
+from lerobot_safety.data.splits import load_splits, save_splits, split_episodes
+from lerobot_safety.data.writer import SafetyDatasetWriter
+
+__all__ = [
+    "ENV_STATE_KEY",
+    "FAILURE_KEY",
+    "MODALITIES",
+    "SafetyDatasetWriter",
+    "check_safety_dataset_features",
+    "image_key",
+    "load_splits",
+    "safety_features",
+    "save_splits",
+    "split_episodes",
+]

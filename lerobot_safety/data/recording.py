@@ -1,0 +1,179 @@
+"""Record safety datasets from our simulated environments (``lerobot-safety record``)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from lerobot_safety.data.schema import ENV_STATE_KEY, FAILURE_KEY
+from lerobot_safety.data.writer import SafetyDatasetWriter
+from lerobot_safety.demonstrators import DEMONSTRATOR_MODES, UnicycleDemonstrator
+from lerobot_safety.envs import thermal_unicycle as tu
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RecordableEnv:
+    """How to build an env and its dataset schema for recording."""
+
+    make_env: Callable[..., object]
+    fps: int
+    state_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    env_state_names: tuple[str, ...]
+    modalities: tuple[str, ...]
+    robot_type: str
+
+
+RECORDABLE_ENVS: dict[str, RecordableEnv] = {
+    "thermal_unicycle": RecordableEnv(
+        make_env=lambda image_size, max_steps: tu.ThermalUnicycleGymEnv(
+            image_size=image_size, init_distribution="uniform", episode_length=max_steps
+        ),
+        fps=20,
+        state_names=tu.STATE_NAMES,
+        action_names=tu.ACTION_NAMES,
+        env_state_names=tu.ENV_STATE_NAMES,
+        modalities=("rgb", "ir"),
+        robot_type="thermal_unicycle",
+    ),
+}
+
+
+def episode_seed(seed: int, episode_index: int) -> int:
+    """Seed of one episode: independent streams per episode, so ``--resume`` continues identically."""
+    return int(np.random.SeedSequence([seed, episode_index]).generate_state(1)[0])
+
+
+def record_dataset(
+    env: str = "thermal_unicycle",
+    episodes: int = 50,
+    root: str | Path = "outputs/datasets/thermal_unicycle",
+    seed: int = 0,
+    repo_id: str | None = None,
+    image_size: int = 128,
+    max_steps: int = 100,
+    policy: str = "random",
+    overwrite: bool = False,
+    resume: bool = False,
+    use_videos: bool = False,
+    progress: bool = True,
+    after_episode: Callable[[int], None] | None = None,
+) -> Path:
+    """Record ``episodes`` episodes (with ``resume``: until the dataset holds that many).
+
+    ``policy`` is ``random`` (paper data: uniformly random controls) or a demonstrator mode
+    (``goal``: teleop-like goal-directed driving, ``stay``). Episodes start from the uniform
+    initial-state distribution and last at most ``max_steps`` frames or until the vehicle leaves the
+    valid state space. ``after_episode(i)`` is called after episode ``i`` is saved (used by tests to
+    simulate an interruption).
+    """
+    if env not in RECORDABLE_ENVS:
+        raise ValueError(f"unknown env {env!r}; recordable envs: {sorted(RECORDABLE_ENVS)}")
+    if policy not in DEMONSTRATOR_MODES:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {DEMONSTRATOR_MODES}")
+    if episodes < 1 or max_steps < 1:
+        raise ValueError("episodes and max_steps must be >= 1")
+    spec = RECORDABLE_ENVS[env]
+    root = Path(root)
+    repo_id = repo_id or f"local/{root.name}"
+    gym_env = spec.make_env(image_size, max_steps)
+    if resume:
+        writer = SafetyDatasetWriter.resume(root, repo_id)
+        if writer.image_shapes.get(spec.modalities[0], (None,))[0] != image_size:
+            writer.close()
+            raise ValueError(f"cannot resume {root}: it stores images of shape {writer.image_shapes}")
+    else:
+        writer = SafetyDatasetWriter.create(
+            root=root,
+            repo_id=repo_id,
+            fps=spec.fps,
+            image_shapes={m: (image_size, image_size) for m in spec.modalities},
+            state_names=spec.state_names,
+            action_names=spec.action_names,
+            env_state_names=spec.env_state_names,
+            robot_type=spec.robot_type,
+            use_videos=use_videos,
+            overwrite=overwrite,
+        )
+    with writer:
+        start = writer.num_episodes
+        bar = tqdm(range(start, episodes), desc=f"recording {env}", unit="ep", disable=not progress,
+                   initial=start, total=episodes)
+        for ep in bar:
+            ep_seed = episode_seed(seed, ep)
+            controller = UnicycleDemonstrator(mode=policy, seed=ep_seed + 1)
+            obs, info = gym_env.reset(seed=ep_seed)
+            done = False
+            while not done:
+                action = controller(obs["agent_pos"])[0].astype(np.float32)
+                writer.add_frame(
+                    images={m: obs["pixels"][m] for m in spec.modalities},
+                    state=obs["agent_pos"],
+                    action=action,
+                    failure=info["unsafe"],
+                    environment_state=[info["heat"]],
+                    task=gym_env.task,
+                )
+                obs, _, terminated, truncated, info = gym_env.step(action)
+                done = terminated or truncated
+            writer.save_episode()
+            if after_episode is not None:
+                after_episode(ep)
+    (root / "meta" / "safety_recording.json").write_text(
+        json.dumps(
+            {"env": env, "episodes": episodes, "seed": seed, "image_size": image_size,
+             "max_steps": max_steps, "policy": policy},
+            indent=2,
+        )
+    )
+    return root
+
+
+def summarize_dataset(root: str | Path, repo_id: str | None = None) -> dict:
+    """Summary statistics of a safety dataset, read back through the stock ``LeRobotDataset``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    ds = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    cols = ds.hf_dataset.with_format("numpy", columns=[FAILURE_KEY, "episode_index"]
+                                     + ([ENV_STATE_KEY] if ENV_STATE_KEY in ds.features else []))
+    failure = np.asarray(cols[FAILURE_KEY]).reshape(-1)
+    episode = np.asarray(cols["episode_index"]).reshape(-1)
+    unsafe_eps = np.unique(episode[failure > 0.5])
+    summary = {
+        "root": str(root),
+        "episodes": int(ds.num_episodes),
+        "frames": int(ds.num_frames),
+        "fps": int(ds.fps),
+        "features": {k: list(v["shape"]) for k, v in ds.features.items() if k.startswith(("observation", "action"))},
+        "unsafe_frame_fraction": float(failure.mean()) if failure.size else 0.0,
+        "episodes_with_failure": int(unsafe_eps.size),
+        "mean_episode_length": float(ds.num_frames / max(ds.num_episodes, 1)),
+    }
+    if ENV_STATE_KEY in ds.features:
+        heat = np.asarray(cols[ENV_STATE_KEY]).reshape(len(failure), -1)[:, 0]
+        summary["heat"] = {"min": float(heat.min()), "mean": float(heat.mean()), "max": float(heat.max())}
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    lines = [
+        f"dataset {summary['root']}: {summary['episodes']} episodes, {summary['frames']} frames @ {summary['fps']} fps",
+        f"  mean episode length {summary['mean_episode_length']:.1f} frames",
+        f"  unsafe frames {100 * summary['unsafe_frame_fraction']:.1f}%, "
+        f"episodes with a failure {summary['episodes_with_failure']}/{summary['episodes']}",
+    ]
+    if "heat" in summary:
+        h = summary["heat"]
+        lines.append(f"  heat min {h['min']:.3f} mean {h['mean']:.3f} max {h['max']:.3f}")
+    lines.append("  features:")
+    lines += [f"    {k:<36} {tuple(v)}" for k, v in summary["features"].items()]
+    return "\n".join(lines)

@@ -1,0 +1,394 @@
+"""Tests of lerobot_safety.diagnostics: Wilson intervals, the safety confusion table, the
+observability (mutual-information) probe and the plot helpers."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import FrozenInstanceError
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_safety.diagnostics import (
+    ProbeResult,
+    SafetyConfusion,
+    observability_probe,
+    plot_failure_probability_histogram,
+    plot_frame_strips,
+    plot_intervention_histogram,
+    plot_rate_bars,
+    safety_confusion,
+    wilson_interval,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# ==================================================================================================
+# wilson_interval
+# ==================================================================================================
+# Newcombe, R. G. (1998), "Two-sided confidence intervals for the single proportion: comparison of
+# seven methods", Stat. Med. 17:857-872, Table I; method 3 = Wilson score, method 4 = Wilson score
+# with continuity correction. Each value was re-derived by hand from the closed forms (z = 1.959964,
+# z^2 = 3.841459):
+#   method 3: (2r + z^2 -/+ z sqrt(z^2 + 4 r (n - r) / n)) / (2 (n + z^2))
+#   method 4: L = (2r + z^2 - 1 - z sqrt(z^2 - 2 - 1/n + 4 p (n q + 1))) / (2 (n + z^2))
+#             U = (2r + z^2 + 1 + z sqrt(z^2 + 2 - 1/n + 4 p (n q - 1))) / (2 (n + z^2))
+# Worked examples:
+#   0/20, method 4, U: sqrt(3.841459 + 2 - 0.05 + 0) = sqrt(5.791459) = 2.406545;
+#       (0 + 3.841459 + 1 + 1.959964 * 2.406545) / (2 * 23.841459) = 9.558289 / 47.682918 = 0.2005
+#   0/20, method 3, U: (3.841459 + 1.959964 * sqrt(3.841459)) / 47.682918
+#       = (3.841459 + 3.841459) / 47.682918 = 0.1611
+#   1/29, method 4, L: 4 p (n q + 1) = 4 * (1/29) * 29 = 4; sqrt(3.841459 - 2 - 0.034483 + 4)
+#       = sqrt(5.806976) = 2.409767; (2 + 3.841459 - 1 - 4.723057) / (2 * 32.841459)
+#       = 0.118402 / 65.682918 = 0.0018
+#   1/29, method 3, L: sqrt(3.841459 + 4 * 28 / 29) = sqrt(7.703528) = 2.775523;
+#       (2 + 3.841459 - 5.439924) / 65.682918 = 0.401535 / 65.682918 = 0.0061
+#   81/263, method 3, L: sqrt(3.841459 + 4 * 81 * 182 / 263) = sqrt(228.053) = 15.10142;
+#       (162 + 3.841459 - 29.59824) / (2 * 266.841459) = 136.24322 / 533.68292 = 0.2553
+NEWCOMBE_TABLE_I = [
+    # (r, n, method 3 (no CC), method 4 (CC))
+    (81, 263, (0.2553, 0.3662), (0.2535, 0.3682)),
+    (15, 148, (0.0624, 0.1605), (0.0598, 0.1644)),
+    (0, 20, (0.0, 0.1611), (0.0, 0.2005)),
+    (1, 29, (0.0061, 0.1718), (0.0018, 0.1963)),
+]
+
+
+@pytest.mark.parametrize("r, n, plain, corrected", NEWCOMBE_TABLE_I)
+def test_wilson_matches_newcombe_table(r, n, plain, corrected):
+    assert wilson_interval(r, n, continuity_correction=False) == pytest.approx(plain, abs=6e-5)
+    assert wilson_interval(r, n) == pytest.approx(corrected, abs=6e-5)
+    assert wilson_interval(r, n, confidence=0.95, continuity_correction=True) == wilson_interval(r, n)
+
+
+def test_wilson_matches_scipy_on_a_grid():
+    stats = pytest.importorskip("scipy.stats")
+    for n in (1, 2, 5, 17, 60, 250):
+        for r in sorted({0, 1, n // 3, n // 2, n - 1, n}):
+            for conf in (0.8, 0.95, 0.99):
+                res = stats.binomtest(r, n).proportion_ci(confidence_level=conf, method="wilsoncc")
+                assert wilson_interval(r, n, conf) == pytest.approx((res.low, res.high), abs=1e-9)
+                res = stats.binomtest(r, n).proportion_ci(confidence_level=conf, method="wilson")
+                got = wilson_interval(r, n, conf, continuity_correction=False)
+                assert got == pytest.approx((res.low, res.high), abs=1e-9)
+
+
+def test_wilson_boundary_conventions():
+    assert wilson_interval(0, 7)[0] == 0.0
+    assert wilson_interval(7, 7)[1] == 1.0
+    # symmetry: the interval of n - r is the mirror image of the interval of r
+    lo, hi = wilson_interval(3, 11)
+    lo2, hi2 = wilson_interval(8, 11)
+    assert (lo, hi) == pytest.approx((1 - hi2, 1 - lo2), abs=1e-12)
+
+
+def test_wilson_properties():
+    for n in (1, 3, 10, 41, 200):
+        prev_low = prev_high = -1.0
+        for r in range(n + 1):
+            for cc in (False, True):
+                lo, hi = wilson_interval(r, n, continuity_correction=cc)
+                assert 0.0 <= lo <= r / n <= hi <= 1.0
+            plain = wilson_interval(r, n, continuity_correction=False)
+            corrected = wilson_interval(r, n)
+            assert corrected[0] <= plain[0] + 1e-12 and plain[1] <= corrected[1] + 1e-12
+            narrow, wide = wilson_interval(r, n, 0.8), wilson_interval(r, n, 0.99)
+            assert wide[0] <= narrow[0] and narrow[1] <= wide[1]
+            # both ends are non-decreasing in the number of successes
+            assert corrected[0] >= prev_low and corrected[1] >= prev_high
+            prev_low, prev_high = corrected
+    # more data at the same proportion -> a narrower interval
+    widths = [np.subtract(*wilson_interval(n // 4, n)[::-1]) for n in (8, 40, 200, 1000)]
+    assert all(a > b for a, b in zip(widths, widths[1:]))
+
+
+def test_wilson_accepts_numpy_integers():
+    assert wilson_interval(np.int64(3), np.int32(10)) == wilson_interval(3, 10)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((0, 0), "n must be positive"),
+        ((1, -3), "n must be positive"),
+        ((-1, 10), r"successes must lie in \[0, n\]"),
+        ((11, 10), r"successes must lie in \[0, n\]"),
+        ((2.5, 10), "successes must be an integer"),
+        ((2, 10, 1.0), "confidence"),
+        ((2, 10, 0.0), "confidence"),
+    ],
+)
+def test_wilson_errors(args, match):
+    with pytest.raises(ValueError, match=match):
+        wilson_interval(*args)
+
+
+# ==================================================================================================
+# safety_confusion
+# ==================================================================================================
+def test_safety_confusion_hand_example():
+    #   index          0  1  2  3  4  5  6  7  8  9
+    pred_unsafe = [0, 0, 0, 0, 0, 1, 1, 1, 0, 1]
+    true_unsafe = [0, 0, 0, 0, 1, 1, 0, 1, 1, 1]
+    # TS (pred safe, safe)      : 0 1 2 3 -> 4
+    # FS (pred safe, unsafe)    : 4 8     -> 2
+    # FU (pred unsafe, safe)    : 6       -> 1
+    # TU (pred unsafe, unsafe)  : 5 7 9   -> 3
+    # F1 safe:   precision 4/6, recall 4/5 -> 2 (8/15) / (22/15) = 16/22 = 8/11 = 2*4 / (2*4 + 2 + 1)
+    # F1 unsafe: precision 3/4, recall 3/5 -> 2 (9/20) / (27/20) = 18/27 = 2/3  = 2*3 / (2*3 + 1 + 2)
+    res = safety_confusion(pred_unsafe, true_unsafe)
+    assert isinstance(res, SafetyConfusion)
+    assert (res.ts, res.fs, res.fu, res.tu) == pytest.approx((0.4, 0.2, 0.1, 0.3))
+    assert res.n == 10
+    assert res.f1 == pytest.approx(8 / 11)
+    assert res.f1_unsafe == pytest.approx(2 / 3)
+    assert res.to_dict() == {
+        "ts": res.ts, "fs": res.fs, "fu": res.fu, "tu": res.tu, "n": 10,
+        "f1": res.f1, "f1_unsafe": res.f1_unsafe,
+    }
+    with pytest.raises(FrozenInstanceError):
+        res.ts = 0.0  # type: ignore[misc]
+    # the same table from booleans, torch tensors and a [2, 5] layout
+    as_bool = safety_confusion(np.array(pred_unsafe, bool), torch.tensor(true_unsafe, dtype=torch.bool))
+    as_grid = safety_confusion(np.reshape(pred_unsafe, (2, 5)), np.reshape(true_unsafe, (2, 5)))
+    assert as_bool == res and as_grid == res
+
+
+def test_safety_confusion_undefined_and_zero_f1():
+    # every sample unsafe and predicted unsafe: SAFE never occurs nor is predicted -> nan
+    res = safety_confusion([1, 1, 1], [1, 1, 1])
+    assert math.isnan(res.f1) and res.f1_unsafe == 1.0 and res.tu == 1.0
+    res = safety_confusion([0, 0], [0, 0])
+    assert res.f1 == 1.0 and math.isnan(res.f1_unsafe)
+    # unsafe occurs but is never predicted: F1_unsafe is defined and equals 0
+    res = safety_confusion([0, 0, 0, 0], [1, 0, 0, 0])
+    assert res.f1_unsafe == 0.0 and res.fs == 0.25
+    assert res.f1 == pytest.approx(2 * 3 / (2 * 3 + 1 + 0))
+
+
+@pytest.mark.parametrize(
+    "pred, true, match",
+    [
+        ([], [], "empty"),
+        ([0, 1], [0, 1, 1], "same shape"),
+        ([0, 2], [0, 1], "pred_unsafe must contain only 0"),
+        ([0, 1], [0.5, 1], "true_unsafe must contain only 0"),
+        ([0, 1], [float("nan"), 1], "true_unsafe"),
+    ],
+)
+def test_safety_confusion_errors(pred, true, match):
+    with pytest.raises(ValueError, match=match):
+        safety_confusion(pred, true)
+
+
+# ==================================================================================================
+# observability_probe
+# ==================================================================================================
+def _grouped(n_groups: int, per_group: int) -> np.ndarray:
+    return np.repeat(np.arange(n_groups), per_group)
+
+
+def _true_normalized_mi(prior: float, separation: float) -> float:
+    """I(Y;X)/H(Y) for y ~ Bernoulli(prior), x | y ~ N(mu_y, I) with |mu_1 - mu_0| = separation.
+
+    Only the projection u on (mu_1 - mu_0) / separation carries information: u | y=0 ~ N(0, 1),
+    u | y=1 ~ N(separation, 1). I = H(Y) - E_u[H(Y | u)] with the posterior
+    P(y=1 | u) = prior N(u - separation) / ((1 - prior) N(u) + prior N(u - separation)),
+    integrated numerically with scipy.integrate.quad.
+    """
+    integrate = pytest.importorskip("scipy.integrate")
+    norm = pytest.importorskip("scipy.stats").norm
+
+    def h2(p: float) -> float:
+        return -sum(q * math.log2(q) for q in (p, 1 - p) if q > 0)
+
+    def integrand(u: float) -> float:
+        safe, unsafe = (1 - prior) * norm.pdf(u), prior * norm.pdf(u - separation)
+        return (safe + unsafe) * h2(unsafe / (safe + unsafe))
+
+    cond_entropy, _ = integrate.quad(integrand, -12.0, separation + 12.0, limit=200)
+    return (h2(prior) - cond_entropy) / h2(prior)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_probe_uninformative_features(seed):
+    rng = np.random.default_rng(100 + seed)
+    n_groups, per_group = 200, 20
+    x = rng.normal(size=(n_groups * per_group, 16))
+    y = rng.random(n_groups * per_group) < 0.4
+    res = observability_probe(x, y, _grouped(n_groups, per_group), seed=seed)
+    assert abs(res.mi_normalized) < 0.05
+    assert res.mi_normalized < 0.02  # never a large positive value
+    assert res.mi_bits == pytest.approx(res.label_entropy_bits - res.cross_entropy_bits)
+    assert res.mi_normalized == pytest.approx(res.mi_bits / res.label_entropy_bits)
+    assert abs(res.balanced_accuracy - 0.5) < 0.06
+
+
+def test_probe_deterministic_label_is_fully_observable():
+    rng = np.random.default_rng(7)
+    n_groups, per_group = 100, 20
+    n = n_groups * per_group
+    y = rng.random(n) < 0.3
+    x = rng.normal(size=(n, 6))
+    x[:, 0] = np.where(y, 1.0, -1.0) * (2.0 + rng.exponential(size=n))  # margin of 4 around 0
+    assert np.array_equal(x[:, 0] > 0, y)
+    res = observability_probe(x, y.astype(np.int64), _grouped(n_groups, per_group))
+    assert res.mi_normalized > 0.9
+    assert res.accuracy == 1.0 and res.balanced_accuracy == 1.0
+    assert res.cross_entropy_bits < 0.1 * res.label_entropy_bits
+
+
+@pytest.mark.parametrize("prior, separation", [(0.3, 1.5), (0.5, 1.0), (0.2, 2.5)])
+def test_probe_matches_true_mutual_information_of_gaussians(prior, separation):
+    rng = np.random.default_rng(11)
+    n_groups, per_group, dim = 1000, 40, 4
+    n = n_groups * per_group
+    y = rng.random(n) < prior
+    mu1 = np.zeros(dim)
+    mu1[:2] = separation / math.sqrt(2.0)  # |mu_1 - mu_0| = separation, spread over two features
+    x = rng.normal(size=(n, dim)) + y[:, None] * mu1
+    truth = _true_normalized_mi(prior, separation)
+    # One evaluation split holds 4,000 samples, whose sampling noise alone is about 0.014 in
+    # normalised units (an oracle probe with the true posterior scatters as much), so we check each
+    # split loosely and the average over 8 group splits (seeds) tightly.
+    results = [observability_probe(x, y, _grouped(n_groups, per_group), seed=s) for s in range(8)]
+    estimates = np.array([r.mi_normalized for r in results])
+    assert np.all(np.abs(estimates - truth) < 0.06), (estimates, truth)
+    assert estimates.mean() == pytest.approx(truth, abs=0.03)
+    # the probe is well specified (the Bayes posterior is logistic), so little rescaling is needed
+    assert all(0.5 < r.temperature < 2.0 for r in results)
+
+
+def test_probe_result_fields_split_sizes_and_determinism():
+    rng = np.random.default_rng(5)
+    n_groups, per_group = 50, 12
+    n = n_groups * per_group
+    y = rng.random(n) < 0.5
+    x = rng.normal(size=(n, 3)) + y[:, None]
+    groups = _grouped(n_groups, per_group)
+    res = observability_probe(x, y, groups, seed=4)
+    assert isinstance(res, ProbeResult)
+    # 50 trajectories -> 40 / 5 / 5 trajectories of 12 samples each
+    assert (res.n_train, res.n_calib, res.n_eval) == (480, 60, 60)
+    assert set(res.to_dict()) == {
+        "mi_normalized", "mi_bits", "label_entropy_bits", "accuracy", "balanced_accuracy",
+        "cross_entropy_bits", "temperature", "n_train", "n_calib", "n_eval",
+    }
+    assert 0.0 < res.label_entropy_bits <= 1.0 and res.temperature > 0
+    with pytest.raises(FrozenInstanceError):
+        res.mi_bits = 0.0  # type: ignore[misc]
+    # same seed -> identical result, also from torch inputs and shuffled samples
+    assert observability_probe(x, y, groups, seed=4) == res
+    as_torch = [torch.from_numpy(a) for a in (x, y, groups)]
+    assert observability_probe(*as_torch, seed=4) == res
+    perm = rng.permutation(n)
+    shuffled = observability_probe(x[perm], y[perm], groups[perm], seed=4)
+    assert shuffled.to_dict() == pytest.approx(res.to_dict(), rel=1e-6, abs=1e-9)
+    # another seed -> another split of the trajectories
+    assert observability_probe(x, y, groups, seed=5) != res
+    # string group ids work as well
+    assert observability_probe(x, y, np.array([f"traj{g:03d}" for g in groups]), seed=4) == res
+
+
+def test_probe_error_single_class():
+    x = np.random.default_rng(0).normal(size=(200, 3))
+    with pytest.raises(ValueError, match="only one class"):
+        observability_probe(x, np.zeros(200), _grouped(20, 10))
+
+
+def test_probe_error_single_class_in_evaluation_split():
+    # every trajectory has a constant label; with 10 trajectories the evaluation split holds exactly
+    # one trajectory, hence a single class, whatever the seed
+    x = np.random.default_rng(0).normal(size=(100, 3))
+    y = np.repeat(np.arange(10) % 2, 10)
+    for seed in range(3):
+        with pytest.raises(ValueError, match="evaluation split .* contains only"):
+            observability_probe(x, y, _grouped(10, 10), seed=seed)
+
+
+def test_probe_error_too_few_groups():
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="at least 10 distinct groups.*got 9"):
+        observability_probe(rng.normal(size=(90, 3)), rng.random(90) < 0.5, _grouped(9, 10))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_probe_error_non_finite_embeddings(bad):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 3))
+    x[17, 1] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        observability_probe(x, rng.random(200) < 0.5, _grouped(20, 10))
+
+
+def test_probe_error_mismatched_lengths():
+    rng = np.random.default_rng(0)
+    x, y, g = rng.normal(size=(200, 3)), rng.random(200) < 0.5, _grouped(20, 10)
+    with pytest.raises(ValueError, match="matching lengths"):
+        observability_probe(x, y[:-1], g)
+    with pytest.raises(ValueError, match="matching lengths"):
+        observability_probe(x, y, g[:-1])
+    with pytest.raises(ValueError, match=r"shape \[N, D\]"):
+        observability_probe(x[:, 0], y, g)
+
+
+@pytest.mark.parametrize("bad_value", [2, -1, 0.5])
+def test_probe_error_labels_not_binary(bad_value):
+    rng = np.random.default_rng(0)
+    y = (rng.random(200) < 0.5).astype(np.float64)
+    y[3] = bad_value
+    with pytest.raises(ValueError, match=r"labels must contain only 0 \(safe\) and 1 \(unsafe\)"):
+        observability_probe(rng.normal(size=(200, 3)), y, _grouped(20, 10))
+
+
+# ==================================================================================================
+# plots (smoke tests: a PNG is written and returned, inputs are validated)
+# ==================================================================================================
+def _assert_png(path) -> None:
+    with open(path, "rb") as fh:
+        assert fh.read(8) == PNG_MAGIC
+
+
+def test_plots_write_pngs(tmp_path):
+    rng = np.random.default_rng(0)
+    out = plot_intervention_histogram(
+        {"RGB": rng.uniform(0.5, 0.9, 40), "RGB+IR": rng.uniform(0.6, 0.8, 30), "none": []},
+        tmp_path / "sub" / "interventions.png",
+        quantity="heat h",
+        threshold=0.8,
+    )
+    assert out == tmp_path / "sub" / "interventions.png"
+    _assert_png(out)
+    _assert_png(plot_intervention_histogram({"RGB": []}, tmp_path / "empty.png"))
+    probs = rng.random(60)
+    _assert_png(plot_failure_probability_histogram(probs, tmp_path / "p.png", eps=0.3))
+    _assert_png(
+        plot_failure_probability_histogram(
+            torch.from_numpy(probs), tmp_path / "p_split.png", eps=0.3, labels=probs > 0.5
+        )
+    )
+    rates = {"RGB": (3, 10), "MM": (10, 10), "RGB-MM": (0, 10)}
+    _assert_png(plot_rate_bars(rates, tmp_path / "r.png", "lift rate"))
+    frames = rng.integers(0, 256, size=(4, 16, 16, 3), dtype=np.uint8)
+    _assert_png(
+        plot_frame_strips(
+            frames, frames[::-1].copy(), [0, 0, 1, 1], [0, 1, 1, 0], tmp_path / "f.png", "rollout"
+        )
+    )
+    _assert_png(plot_frame_strips(frames[:1], frames[:1], [1], [0], tmp_path / "f1.png", "one frame"))
+
+
+def test_plot_input_errors(tmp_path):
+    frames = np.zeros((3, 8, 8, 3), dtype=np.uint8)
+    with pytest.raises(ValueError, match="same length"):
+        plot_frame_strips(frames, frames[:2], [0, 0, 1], [0, 0, 1], tmp_path / "x.png", "t")
+    with pytest.raises(ValueError, match="uint8"):
+        plot_frame_strips(frames.astype(float), frames, [0, 0, 1], [0, 0, 1], tmp_path / "x.png", "t")
+    with pytest.raises(ValueError, match=r"\[T, H, W, 3\]"):
+        plot_frame_strips(frames[..., 0], frames, [0, 0, 1], [0, 0, 1], tmp_path / "x.png", "t")
+    with pytest.raises(ValueError, match="same length as probs"):
+        plot_failure_probability_histogram([0.1, 0.2], tmp_path / "x.png", labels=[True])
+    with pytest.raises(ValueError, match="successes"):
+        plot_rate_bars({"bad": (5, 3)}, tmp_path / "x.png", "bad")
