@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    # LeRobot probes torchcodec at import and logs a long ffmpeg traceback when the system has no ffmpeg
+    # libraries; our datasets store lossless PNG frames by default and decode videos with pyav otherwise.
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

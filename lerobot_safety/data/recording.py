@@ -82,6 +82,10 @@ def record_dataset(
     if episodes < 1 or max_steps < 1:
         raise ValueError("episodes and max_steps must be >= 1")
     spec = RECORDABLE_ENVS[env]
+    if progress:  # one bar for the recording, not one per saved episode from `datasets`
+        import datasets
+
+        datasets.disable_progress_bars()
     root = Path(root)
     repo_id = repo_id or f"local/{root.name}"
     gym_env = spec.make_env(image_size, max_steps)
