@@ -1,0 +1,27 @@
+"""Latent world models of ``lerobot_safety`` (pure PyTorch cores; the LeRobot policy types wrap them).
+
+* :mod:`lerobot_safety.world_models.rssm`: the DreamerV3-style RSSM with a failure-margin head
+  (Thermal Unicycle, Wax Melting), wrapped by the ``safety_rssm`` policy type.
+"""
+
+from lerobot_safety.world_models.rssm import (
+    RSSM,
+    STATE_MODALITY,
+    LatentState,
+    RSSMConfig,
+    RSSMLossOutput,
+    diag_gaussian_kl,
+    hinge_margin_loss,
+    margin_sign_metrics,
+)
+
+__all__ = [
+    "RSSM",
+    "STATE_MODALITY",
+    "LatentState",
+    "RSSMConfig",
+    "RSSMLossOutput",
+    "diag_gaussian_kl",
+    "hinge_margin_loss",
+    "margin_sign_metrics",
+]

@@ -1,0 +1,296 @@
+"""``safety_rssm``: the RSSM world model of :mod:`lerobot_safety.world_models.rssm` as a LeRobot policy type.
+
+It is trained by the stock ``lerobot-train`` (``forward`` returns the world-model loss) and saved / loaded
+as safetensors with ``save_pretrained`` / ``from_pretrained``. It is *not* a controller: ``select_action``
+raises :class:`WorldModelIsNotAPolicyError`; shields and safety filters hold the policy, use
+:attr:`SafetyRSSMPolicy.model` (the batched RSSM API) or :meth:`SafetyRSSMPolicy.observe_step` for
+online filtering, and produce the actions themselves.
+
+Units: batches come from the policy's preprocessor, so images are in ``[0, 1]`` and
+``observation.state`` / ``action`` are standardised with the dataset statistics (the postprocessor maps
+actions back to env units).
+"""
+
+from __future__ import annotations
+
+import contextvars
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_IMAGES
+from lerobot.utils.device_utils import resolve_safetensors_device
+from safetensors.torch import load_file
+from torch import Tensor
+
+from lerobot_safety.data.splits import split_episodes
+from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig
+
+from .configuration_safety_rssm import SafetyRSSMConfig, modality_key
+
+logger = logging.getLogger(__name__)
+
+_LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("safety_rssm_loading", default=False)
+
+
+class WorldModelIsNotAPolicyError(RuntimeError):
+    """Raised by ``select_action`` / ``predict_action_chunk`` of a bare world model."""
+
+
+class CheckpointMismatchError(RuntimeError):
+    """The checkpoint's weights do not match the model built from its config (missing / extra / reshaped)."""
+
+
+def rssm_config_from_policy_config(config: SafetyRSSMConfig) -> RSSMConfig:
+    """The pure-torch :class:`RSSMConfig` of a validated :class:`SafetyRSSMConfig`."""
+    modalities = dict.fromkeys(config.model_input_modalities + config.reconstruction_targets)
+    image_shapes, vector_dims = {}, {}
+    for m in modalities:
+        shape = tuple(config.feature_of(m).shape)
+        if m == STATE_MODALITY:
+            vector_dims[m] = int(shape[0])
+        else:
+            image_shapes[m] = shape
+    action = config.output_features.get(ACTION) if config.output_features else None
+    if action is None:
+        raise ValueError(f"the policy config has no `{ACTION}` output feature (is the dataset a safety dataset?)")
+    return RSSMConfig(
+        action_dim=int(action.shape[0]),
+        image_shapes=image_shapes,
+        vector_dims=vector_dims,
+        input_modalities=tuple(config.model_input_modalities),
+        reconstruction_targets=tuple(config.reconstruction_targets),
+        cnn_depth=config.cnn_depth,
+        cnn_multipliers=tuple(config.cnn_multipliers),
+        cnn_norm=config.cnn_norm,
+        mlp_layers=config.mlp_layers,
+        mlp_units=config.mlp_units,
+        deter=config.deter,
+        stoch=config.stoch,
+        hidden=config.hidden,
+        min_std=config.min_std,
+        init_std=config.init_std,
+        margin_units=config.margin_units,
+        margin_delta=config.margin_delta,
+        free_nats=config.free_nats,
+        kl_dyn_scale=config.kl_dyn_scale,
+        kl_rep_scale=config.kl_rep_scale,
+        recon_scale=config.recon_scale,
+        margin_scale=config.margin_scale,
+    )
+
+
+class SafetyRSSMPolicy(PreTrainedPolicy):
+    """DreamerV3-style RSSM world model with a failure-margin head ``l(z)`` (unsafe iff ``l(z) < 0``).
+
+    ``forward(batch)`` filters the ``[B, seq_len]`` windows of a ``lerobot-train`` batch and returns the
+    world-model loss on the training episodes plus logging metrics; windows of ``config.val_episodes``
+    are excluded from the loss and yield the ``val_*`` metrics (posterior mean, no gradient).
+    """
+
+    config_class = SafetyRSSMConfig
+    name = "safety_rssm"
+
+    def __init__(
+        self,
+        config: SafetyRSSMConfig,
+        dataset_stats: Mapping[str, Mapping[str, Tensor]] | None = None,
+        dataset_meta: Any | None = None,
+        **kwargs: Any,
+    ):
+        super().__init__(config)
+        if dataset_meta is not None:
+            self._check_dataset(config, dataset_meta)
+        config.validate_features()
+        self.model = RSSM(rssm_config_from_policy_config(config))
+        if config.image_normalization == "dataset_stats":
+            self._set_image_stats(dataset_stats)
+        if config.val_episodes is None and config.val_fraction > 0 and dataset_meta is not None:
+            config.val_episodes = self._resolve_val_episodes(config, int(dataset_meta.total_episodes))
+        self.register_buffer("_val_episodes", torch.as_tensor(config.val_episodes or [], dtype=torch.long),
+                             persistent=False)
+        self._latent: LatentState | None = None
+
+    # ------------------------------------------------------------------------- construction helpers
+    @staticmethod
+    def _check_dataset(config: SafetyRSSMConfig, dataset_meta: Any) -> None:
+        features = dataset_meta.features
+        if config.failure_key not in features:
+            raise ValueError(
+                f"the dataset has no safety label {config.failure_key!r} (features: {sorted(features)}); "
+                "record it with `lerobot-safety record` or set --policy.failure_key"
+            )
+        if tuple(features[config.failure_key]["shape"]) != (1,):
+            raise ValueError(f"{config.failure_key} must have shape (1,), got {features[config.failure_key]['shape']}")
+
+    @staticmethod
+    def _resolve_val_episodes(config: SafetyRSSMConfig, total_episodes: int) -> list[int]:
+        if total_episodes < 2:
+            raise ValueError(
+                f"val_fraction={config.val_fraction} needs at least 2 episodes, the dataset has {total_episodes}; "
+                "set --policy.val_fraction=0 to train without validation"
+            )
+        split = split_episodes(range(total_episodes), {"train": 1.0 - config.val_fraction, "val": config.val_fraction},
+                               seed=config.split_seed)
+        logger.info(f"safety_rssm: validation episodes (seed {config.split_seed}): {split['val']}")
+        return split["val"]
+
+    def _set_image_stats(self, dataset_stats: Mapping[str, Mapping[str, Tensor]] | None) -> None:
+        if dataset_stats is None:
+            if _LOADING_PRETRAINED.get():
+                return  # the checkpoint's normalisation buffers are loaded right after construction
+            raise ValueError("image_normalization='dataset_stats' needs dataset_stats when building a new model")
+        for m in self.model.config.image_shapes:
+            key = modality_key(m)
+            stats = dataset_stats.get(key)
+            if stats is None or "mean" not in stats or "std" not in stats:
+                raise ValueError(f"dataset_stats has no mean/std for {key}")
+            self.model.set_image_normalization(m, stats["mean"], torch.as_tensor(stats["std"]).clamp_min(1e-3))
+
+    # ------------------------------------------------------------------------- loading (strict)
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args: Any, **kwargs: Any) -> SafetyRSSMPolicy:
+        """Load a checkpoint; every weight must be present with the right shape (see :meth:`_load_as_safetensor`)."""
+        token = _LOADING_PRETRAINED.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        finally:
+            _LOADING_PRETRAINED.reset(token)
+
+    @classmethod
+    def _load_as_safetensor(cls, model: SafetyRSSMPolicy, model_file: str, map_location: str, strict: bool):
+        """Strict loading whatever ``strict`` says: LeRobot loads with ``strict=False``, which would leave
+        missing weights at their random initialisation silently."""
+        state = load_file(model_file, device=resolve_safetensors_device(map_location))
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        reshaped = sorted(k for k in set(state) & set(expected) if tuple(state[k].shape) != tuple(expected[k].shape))
+        if missing or unexpected or reshaped:
+            details = "; ".join(
+                f"{what}: {keys[:8]}{' ...' if len(keys) > 8 else ''}"
+                for what, keys in (("missing", missing), ("unexpected", unexpected),
+                                   ("shape mismatch", [f"{k} {tuple(state[k].shape)} vs {tuple(expected[k].shape)}" for k in reshaped]))
+                if keys
+            )
+            raise CheckpointMismatchError(f"checkpoint {model_file} does not match the safety_rssm config: {details}")
+        model.load_state_dict(state, strict=True)
+        return model
+
+    # ------------------------------------------------------------------------- LeRobot API
+    def get_optim_params(self) -> list[dict[str, Any]]:
+        """Two Adam param groups: the world model (``optimizer_lr``) and the margin head (``margin_lr``)."""
+        return [
+            {"params": self.model.world_model_parameters()},
+            {"params": self.model.margin_parameters(), "lr": self.config.margin_lr},
+        ]
+
+    def reset(self) -> None:
+        """Forget the online latent of :meth:`observe_step` (call at every env reset)."""
+        self._latent = None
+
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        raise WorldModelIsNotAPolicyError(self._not_a_policy_message())
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        raise WorldModelIsNotAPolicyError(self._not_a_policy_message())
+
+    @staticmethod
+    def _not_a_policy_message() -> str:
+        return (
+            "safety_rssm is a world model, not a controller: it has no actions to select. Wrap it in a shield "
+            "or safety filter (e.g. the latent HJ filter or model-predictive shielding of lerobot_safety.shields) "
+            "together with a nominal policy, and run that wrapper instead."
+        )
+
+    # ------------------------------------------------------------------------- batches
+    def observations(self, batch: Mapping[str, Tensor], modalities: list[str] | None = None) -> dict[str, Tensor]:
+        """``{modality: tensor}`` of the model inputs and reconstruction targets from a LeRobot batch."""
+        modalities = modalities or list(dict.fromkeys(self.config.model_input_modalities + self.config.reconstruction_targets))
+        out = {}
+        for m in modalities:
+            key = modality_key(m)
+            if key not in batch:
+                have = sorted(k for k in batch if k.startswith(OBS_IMAGES)) + ([k for k in batch if k == modality_key(STATE_MODALITY)])
+                raise KeyError(f"the batch has no {key} (modality {m!r}); it has {have}")
+            out[m] = batch[key]
+        return out
+
+    def _valid_mask(self, batch: Mapping[str, Tensor], batch_size: int, steps: int, device: torch.device) -> Tensor:
+        """``[B, T]`` True on real frames: False where any used key is padded past the episode end."""
+        keys = [*self.config.input_keys, *self.config.target_keys, ACTION, self.config.failure_key]
+        pad = torch.zeros(batch_size, steps, dtype=torch.bool, device=device)
+        for key in dict.fromkeys(keys):
+            flag = batch.get(f"{key}_is_pad")
+            if flag is not None:
+                pad |= flag.reshape(batch_size, steps).to(device=device, dtype=torch.bool)
+        return ~pad
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
+        """World-model loss on the training windows of ``batch`` and metrics (train and ``val_*``).
+
+        ``batch`` holds ``[B, T, ...]`` windows of every model modality, ``action`` ``[B, T, A]``, the
+        label ``[B, T, 1]``, the ``*_is_pad`` flags and ``episode_index`` ``[B]``.
+        """
+        if reduction != "mean":
+            raise NotImplementedError("safety_rssm computes sequence losses; per-sample weighting is not supported")
+        cfg = self.config
+        if cfg.failure_key not in batch:
+            raise KeyError(f"the batch has no safety label {cfg.failure_key!r}; is this a safety dataset?")
+        obs = self.observations(batch)
+        actions = batch[ACTION]
+        if actions.dim() != 3:
+            raise ValueError(
+                f"expected action windows [B, T, A] (seq_len={cfg.seq_len}), got {tuple(actions.shape)}: "
+                "train with lerobot-train, which loads windows through the config's delta indices"
+            )
+        batch_size, steps = actions.shape[:2]
+        failure = batch[cfg.failure_key].reshape(batch_size, steps)
+        valid = self._valid_mask(batch, batch_size, steps, actions.device)
+        is_val = self._val_rows(batch, batch_size, actions.device)
+
+        log: dict[str, float] = {}
+        train_rows = ~is_val
+        if train_rows.any():
+            rows = train_rows if not train_rows.all() else slice(None)
+            res = self.model.loss(_rows(obs, rows), actions[rows], failure[rows], valid[rows])
+            loss = res.loss
+            log.update({k: float(v) for k, v in res.metrics.items() if k != "loss"})
+        else:  # a batch of validation windows only: a zero loss that still reaches the parameters
+            loss = sum(p.sum() for p in self.model.margin_parameters()) * 0.0
+        if is_val.any():
+            with torch.no_grad():
+                res = self.model.loss(_rows(obs, is_val), actions[is_val], failure[is_val], valid[is_val], sample=False)
+            log.update({f"val_{k}": float(v) for k, v in res.metrics.items()})
+            log["val_frames"] = float(valid[is_val].sum())
+        return loss, log
+
+    def _val_rows(self, batch: Mapping[str, Tensor], batch_size: int, device: torch.device) -> Tensor:
+        if self._val_episodes.numel() == 0:
+            return torch.zeros(batch_size, dtype=torch.bool, device=device)
+        episodes = batch.get("episode_index")
+        if episodes is None:
+            raise KeyError("the batch has no episode_index, needed to hold out the validation episodes "
+                           "(set --policy.val_fraction=0 to train without validation)")
+        episodes = torch.as_tensor(episodes, device=device).reshape(batch_size, -1)[:, 0].long()
+        return torch.isin(episodes, self._val_episodes.to(device))
+
+    # ------------------------------------------------------------------------- online filtering
+    @torch.no_grad()
+    def observe_step(self, batch: Mapping[str, Tensor], prev_action: Tensor | None = None) -> LatentState:
+        """Update and return the online posterior with one preprocessed observation ``[B, ...]``.
+
+        ``prev_action`` is the (normalised) action applied since the previous call; ``None`` (or after
+        :meth:`reset`) starts a new episode. Uses the posterior mean (deterministic filtering).
+        """
+        obs = self.observations(batch, self.config.model_input_modalities)
+        if self._latent is None:
+            prev_action = None
+        self._latent, _ = self.model.filter_step(self._latent, obs, prev_action, sample=False)
+        return self._latent
+
+
+def _rows(obs: Mapping[str, Tensor], rows: Tensor | slice) -> dict[str, Tensor]:
+    return {m: x[rows] for m, x in obs.items()}
