@@ -25,3 +25,26 @@ __all__ = [
     "safety_confusion",
     "wilson_interval",
 ]
+
+# World-model-facing pipelines (``lerobot-safety diagnose observability|rollout``).
+from lerobot_safety.diagnostics.pipeline import (  # noqa: E402
+    SafetyFrames,
+    WorldModel,
+    diagnose_observability,
+    diagnose_rollout,
+    disagreement_confusions,
+    load_safety_frames,
+    load_world_model,
+    raw_signal_embeddings,
+)
+
+__all__ += [
+    "SafetyFrames",
+    "WorldModel",
+    "diagnose_observability",
+    "diagnose_rollout",
+    "disagreement_confusions",
+    "load_safety_frames",
+    "load_world_model",
+    "raw_signal_embeddings",
+]

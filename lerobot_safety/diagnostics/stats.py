@@ -216,7 +216,7 @@ def observability_probe(
     l2: float = 1e-3,
     split: tuple[float, float, float] = (0.8, 0.1, 0.1),
     max_iter: int = 500,
-    temperature_bounds: tuple[float, float] = (1e-2, 1e2),
+    temperature_bounds: tuple[float, float] = (0.25, 1e2),
 ) -> ProbeResult:
     """Estimate how observable the safety label is from an embedding (Barber-Agakov MI bound).
 
@@ -247,7 +247,10 @@ def observability_probe(
         l2: L2 penalty on the probe weights (the objective's mean BCE is in nats).
         split: train / calibration / evaluation fractions of the groups.
         max_iter: maximum number of L-BFGS iterations.
-        temperature_bounds: ``(T_min, T_max)`` searched by the temperature scaling.
+        temperature_bounds: ``(T_min, T_max)`` searched by the temperature scaling. ``T_min = 0.25``
+            (at most 4x sharper than the probe): a calibration split that the probe happens to
+            separate would otherwise drive ``T`` towards 0 and the evaluation cross-entropy (and the
+            MI bound) to large negative values on the first misclassified evaluation sample.
 
     Returns:
         A :class:`ProbeResult`.
