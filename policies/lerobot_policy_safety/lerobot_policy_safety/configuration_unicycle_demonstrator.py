@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.optim.optimizers import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_safety.demonstrators import DEMONSTRATOR_MODES
 
+from .untrained_config import UntrainedPolicyConfig
+
 
 @PreTrainedConfig.register_subclass("unicycle_demonstrator")
 @dataclass
-class UnicycleDemonstratorConfig(PreTrainedConfig):
+class UnicycleDemonstratorConfig(UntrainedPolicyConfig):
     """Teleop-like scripted driver (see :class:`lerobot_safety.demonstrators.UnicycleDemonstrator`).
 
     Usable for recording (``lerobot-safety record --policy goal``) and as a nominal policy in
@@ -27,15 +28,6 @@ class UnicycleDemonstratorConfig(PreTrainedConfig):
     cruise_speed: float = 0.6
     noise_scale: float = 0.3
     seed: int = 0
-    push_to_hub: bool = False
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -45,28 +37,12 @@ class UnicycleDemonstratorConfig(PreTrainedConfig):
             raise ValueError(f"goal must be [x, y], got {self.goal}")
 
     def validate_features(self) -> None:
+        """It reads only ``observation.state``: every other input (images, privileged keys) is pruned."""
         state = (self.input_features or {}).get(OBS_STATE)
         if state is None or tuple(state.shape) != (4,):
             raise ValueError(
                 f"unicycle_demonstrator needs {OBS_STATE} = (px, py, theta, v) as input, got {self.input_features}"
             )
+        self.input_features = {OBS_STATE: state}
         if not self.output_features:
             self.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,))}
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> AdamConfig:
-        return AdamConfig(lr=0.0)
-
-    def get_scheduler_preset(self) -> None:
-        return None

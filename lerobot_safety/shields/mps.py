@@ -1,0 +1,89 @@
+r"""Model-predictive shielding (MPS): accept a nominal action chunk only if the world model predicts it safe.
+
+At a replanning point with filtered latent :math:`z_t`, a nominal chunk :math:`a_t, \dots, a_{t+H-1}` is
+rolled through the world model open loop (optionally every ``action_stride``-th action, for a world model
+trained at a lower rate than the policy), giving :math:`z_{t+1}, \dots, z_{t+K}`. With
+:math:`p_{fail}(z) = \sigma(-l(z) / \tau)` (``l`` the failure margin, unsafe iff ``l < 0``; ``tau`` a
+temperature), the chunk is **accepted** iff
+
+.. math::  \max_k p_{fail}(z_{t+k}) < \varepsilon,
+
+else the shield executes its fallback. ``eps`` comes from conformal calibration
+(:func:`lerobot_safety.shields.conformal.conformal_threshold`); ``eps >= 1`` disables the shield (used
+while calibrating). The rollout is batched over environments *and* over candidate chunks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from lerobot_safety.world_models.rssm import RSSM, LatentState
+
+
+def failure_probability(margin: Tensor, temperature: float = 1.0) -> Tensor:
+    """``p_fail = sigmoid(-l(z) / tau)``: 0.5 on the margin's zero level set, monotone decreasing in ``l``."""
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    return torch.sigmoid(-margin / temperature)
+
+
+def subsample_chunk(chunk: Tensor, action_stride: int, horizon: int | None = None) -> Tensor:
+    """Every ``action_stride``-th action of ``chunk [..., H, A]`` (first included), at most ``horizon``."""
+    if action_stride < 1:
+        raise ValueError(f"action_stride must be >= 1, got {action_stride}")
+    out = chunk[..., ::action_stride, :]
+    return out if horizon is None else out[..., :horizon, :]
+
+
+@torch.no_grad()
+def chunk_max_failure_probability(
+    model: RSSM,
+    latent: LatentState,
+    chunks: Tensor,
+    temperature: float = 1.0,
+    action_stride: int = 1,
+    horizon: int | None = None,
+) -> Tensor:
+    """Worst predicted failure probability of each candidate chunk.
+
+    ``latent``: filtered states ``[B, ...]``; ``chunks``: normalised world-model actions ``[B, H, A]``
+    or ``[B, C, H, A]`` (``C`` candidates per state). Returns ``[B]`` or ``[B, C]``.
+    """
+    single = chunks.dim() == 3
+    if single:
+        chunks = chunks[:, None]
+    if chunks.dim() != 4:
+        raise ValueError(f"chunks must be [B, H, A] or [B, C, H, A], got {tuple(chunks.shape)}")
+    batch, cands = chunks.shape[:2]
+    actions = subsample_chunk(chunks, action_stride, horizon)
+    if actions.shape[2] == 0:
+        raise ValueError("empty action chunk: nothing to roll out")
+    start = latent.map(lambda x: x.repeat_interleave(cands, dim=0))
+    states = model.imagine(start, actions.reshape(batch * cands, *actions.shape[2:]), sample=False)
+    margins = model.margin(model.features(states))  # [B*C, K]
+    worst = failure_probability(margins, temperature).amax(dim=-1).reshape(batch, cands)
+    return worst[:, 0] if single else worst
+
+
+@dataclass
+class ChunkVerdict:
+    """MPS verdict per environment: ``accepted [B]`` and ``max_p_fail [B]`` (of the best candidate)."""
+
+    accepted: Tensor
+    max_p_fail: Tensor
+    candidate: Tensor  # [B] index of the chosen (least risky) candidate
+
+
+def mps_verdict(max_p_fail: Tensor, eps: float) -> ChunkVerdict:
+    """Accept iff ``max_k p_fail < eps``; with several candidates, take the least risky one.
+
+    A NaN score is never accepted (NaN comparisons are False), so a broken prediction fails closed.
+    """
+    scores = max_p_fail if max_p_fail.dim() == 2 else max_p_fail[:, None]
+    safe_scores = torch.where(torch.isnan(scores), torch.full_like(scores, float("inf")), scores)
+    best, idx = safe_scores.min(dim=1)
+    accepted = best < eps if eps < 1.0 else torch.isfinite(best)
+    return ChunkVerdict(accepted=accepted, max_p_fail=best, candidate=idx)

@@ -1,0 +1,308 @@
+"""``safety_shield``: a nominal LeRobot policy behind a world-model shield (MPS or least-restrictive HJ).
+
+Per control step (batch of ``B`` envs, env units in and out):
+
+1. check the observation (every key the nominal and the world model read is present, finite, and of the
+   configured shape);
+2. update the world model's filtered latent with this observation and the previously executed action;
+3. ``mps``: where an env has no certified actions queued, take the nominal's whole predicted chunk, roll
+   it through the world model and queue its first ``n_execute`` actions iff ``max_k p_fail < eps``;
+   ``least_restrictive``: filter the nominal's next action with ``Q(z, a_nom) > q_eps``;
+4. execute a queued / certified action, or the fallback.
+
+**Fails closed**: a missing modality, a NaN, a shape mismatch, an empty chunk or any exception inside the
+nominal, the world model or the filter makes the shield execute the fallback (and, if even the fallback
+cannot be computed, the all-zero action), drop its queued actions and its latent, and log why. Every
+step's decision (intervened, reason, ``max_p_fail`` / ``Q``) is in :attr:`SafetyShieldPolicy.last_decision`
+and appended to :attr:`SafetyShieldPolicy.decision_log` (cleared by ``reset()``).
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from lerobot.configs import FeatureType
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION
+from torch import Tensor
+
+from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
+from lerobot_safety.shields.nominal import NominalChunker, action_normalizer, load_policy_strict
+
+from .configuration_safety_shield import SafetyShieldConfig
+
+logger = logging.getLogger(__name__)
+
+NOMINAL_DIR, WORLD_MODEL_DIR, HJ_DIR, HJ_FILE = "nominal", "world_model", "hj_filter", "hj.safetensors"
+
+
+class ShieldInputError(ValueError):
+    """The observation cannot be checked by the shield (missing modality, NaN, wrong shape)."""
+
+
+class SafetyShieldPolicy(PreTrainedPolicy):
+    config_class = SafetyShieldConfig
+    name = "safety_shield"
+    loads_strictly = True  # from_pretrained loads every part with load_policy_strict
+
+    def __init__(self, config: SafetyShieldConfig, **kwargs: Any):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        device = config.device or "cpu"
+        self.nominal, self.nominal_pre, self.nominal_post = load_policy_strict(config.nominal_path, device)
+        self.world_model, self.wm_pre, self.wm_post = load_policy_strict(config.world_model_path, device)
+        if not hasattr(self.world_model, "observe_step"):
+            raise TypeError(f"{config.world_model_path} is a {self.world_model.name!r} policy, not a world model")
+        self.chunker = NominalChunker(self.nominal)
+        self._wm_normalizer = action_normalizer(self.wm_pre)
+        self.hj = self.hj_policy = None
+        if config.hj_path is not None:
+            self._load_hj(Path(config.hj_path), device)
+        self._check_compatible()
+        self.action_dim = int(self.world_model.config.output_features[ACTION].shape[0])
+        # Features of the wrapped policy, as lerobot-eval / make_policy expect them.
+        config.input_features = {**self.world_model.config.input_features, **self.nominal.config.input_features}
+        config.output_features = dict(self.nominal.config.output_features)
+        self.decision_log: list[dict[str, Any]] = []
+        self.last_decision: dict[str, Any] | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------ assembly / checks
+    def _load_hj(self, path: Path, device: str) -> None:
+        """An ``hj_filter`` pretrained folder (trained on this shield's world model) or an HJ safetensors file."""
+        from lerobot_safety.hj.filter import HJSafetyFilter
+
+        if not path.is_dir():
+            self.hj = HJSafetyFilter.from_file(path, device=device, eps=self.config.q_eps)
+            return
+        self.hj_policy, self.hj_pre, self.hj_post = load_policy_strict(path, device)
+        if not hasattr(self.hj_policy, "networks"):
+            raise TypeError(f"{path} is a {self.hj_policy.name!r} policy, not an hj_filter")
+        ours, theirs = self.world_model.state_dict(), self.hj_policy.world_model.state_dict()
+        if ours.keys() != theirs.keys() or any(not torch.equal(ours[k], theirs[k]) for k in ours):
+            raise ValueError(f"the HJ filter {path} was trained on another world model than {self.config.world_model_path}")
+        self.hj = HJSafetyFilter(self.hj_policy.networks, eps=self.config.q_eps)
+
+    def _check_compatible(self) -> None:
+        nom = self.nominal.config.output_features.get(ACTION)
+        wm = self.world_model.config.output_features.get(ACTION)
+        if nom is None or wm is None or tuple(nom.shape) != tuple(wm.shape):
+            raise ValueError(f"nominal action {nom} and world-model action {wm} differ")
+        if self.hj is not None:
+            feat_dim = self.world_model.model.config.feature_dim
+            if self.hj.latent_dim != feat_dim or self.hj.action_dim != int(wm.shape[0]):
+                raise ValueError(
+                    f"HJ filter expects latents of {self.hj.latent_dim} and actions of {self.hj.action_dim}; "
+                    f"the world model has {feat_dim} and {int(wm.shape[0])}"
+                )
+
+    @property
+    def required_inputs(self) -> dict[str, tuple[int, ...]]:
+        feats = {**self.world_model.config.input_features, **self.nominal.config.input_features}
+        return {k: tuple(ft.shape) for k, ft in feats.items() if ft.type is not FeatureType.ACTION}
+
+    def _check_observation(self, batch: dict[str, Tensor]) -> int:
+        sizes = set()
+        for key, shape in self.required_inputs.items():
+            if key not in batch:
+                raise ShieldInputError(f"missing modality {key}")
+            value = batch[key]
+            if not isinstance(value, Tensor) or tuple(value.shape[1:]) != shape:
+                got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise ShieldInputError(f"shape mismatch for {key}: got {got}, expected [B, {', '.join(map(str, shape))}]")
+            if not torch.isfinite(value).all():
+                raise ShieldInputError(f"non-finite values in {key}")
+            sizes.add(value.shape[0])
+        if len(sizes) != 1:
+            raise ShieldInputError(f"inconsistent batch sizes {sorted(sizes)}")
+        return sizes.pop()
+
+    # ------------------------------------------------------------------ action spaces
+    def _to_wm(self, action_env: Tensor) -> Tensor:
+        """Env units -> the world model's normalised action space ([..., A]), with its own normaliser."""
+        return self._wm_normalizer._normalize_action(action_env.to(self.config.device), inverse=False)
+
+    def _from_wm(self, action_wm: Tensor) -> Tensor:
+        return self.wm_post(action_wm)
+
+    def _fallback(self, batch_size: int, features: Tensor | None) -> tuple[Tensor, str | None]:
+        """Fallback actions in env units and, if it had to degrade to zeros, why."""
+        zeros = torch.zeros(batch_size, self.action_dim)
+        mode = self.config.fallback
+        if mode == "zero":
+            return zeros, None
+        if mode == "hold":
+            last = self._last_action
+            return (last.clone(), None) if last is not None and last.shape[0] == batch_size else (zeros, "no previous action to hold")
+        if features is None or not torch.isfinite(features).all():
+            return zeros, "no usable latent for the HJ fallback actor"
+        try:
+            return self._from_wm(self.hj.fallback(features)).cpu(), None
+        except Exception as err:  # fail closed
+            return zeros, f"HJ fallback failed: {type(err).__name__}: {err}"
+
+    # ------------------------------------------------------------------ LeRobot API
+    def reset(self) -> None:
+        self.world_model.reset()
+        self.chunker.reset()
+        self._queue: Tensor | None = None  # [B, n_execute, A] certified env-unit actions
+        self._queue_len: Tensor | None = None  # [B] actions left in the queue
+        self._queue_fill: Tensor | None = None  # [B] actions queued at the last acceptance
+        self._prev_wm_action: Tensor | None = None
+        self._last_action: Tensor | None = None
+        self._step = 0
+        self.decision_log = []
+        self.last_decision = None
+
+    def get_optim_params(self) -> dict:
+        return self.parameters()
+
+    def forward(self, batch):
+        raise RuntimeError("safety_shield assembles pretrained models; train the nominal and the world model instead")
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        return self.select_action(batch)[:, None]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        batch_size = next((v.shape[0] for v in batch.values() if isinstance(v, Tensor) and v.dim() > 0), 1)
+        info: dict[str, Any] = {"step": self._step}
+        try:
+            batch_size = self._check_observation(batch)
+            action, info = self._decide(batch, batch_size, info)
+        except Exception as err:  # fail closed: fallback for every env, forget latent and queue
+            reason = f"{'invalid observation' if isinstance(err, ShieldInputError) else 'internal error'}: {err}"
+            logger.warning("safety_shield: %s -> fallback", reason)
+            features = None
+            action, degraded = self._fallback(batch_size, features)
+            info.update(intervened=[True] * batch_size, reason=[reason + (f" ({degraded})" if degraded else "")] * batch_size,
+                        max_p_fail=[float("nan")] * batch_size, q_value=[float("nan")] * batch_size)
+            self.world_model.reset()
+            self.chunker.reset()
+            self._queue = self._queue_len = self._queue_fill = None
+            self._prev_wm_action = None
+        else:
+            self._prev_wm_action = self._to_wm(action)
+        self._last_action = action.detach().cpu()
+        self._step += 1
+        self.last_decision = info
+        self.decision_log.append(info)
+        return action.to(self.config.device)
+
+    # ------------------------------------------------------------------ the decision itself
+    def _decide(self, batch: dict[str, Tensor], batch_size: int, info: dict[str, Any]) -> tuple[Tensor, dict]:
+        wm_in = self.wm_pre(dict(batch))
+        nom_in = self.nominal_pre(dict(batch))
+        latent = self.world_model.observe_step(wm_in, self._prev_wm_action)
+        features = self.world_model.model.features(latent)
+        if self.config.mode == "least_restrictive":
+            return self._decide_least_restrictive(nom_in, features, batch_size, info)
+        return self._decide_mps(nom_in, latent, features, batch_size, info)
+
+    def _decide_mps(self, nom_in, latent, features, batch_size: int, info: dict) -> tuple[Tensor, dict]:
+        cfg = self.config
+        self.chunker.observe(nom_in)
+        if self._queue is None or self._queue.shape[0] != batch_size:
+            self._queue = torch.zeros(batch_size, cfg.n_execute, self.action_dim)
+            self._queue_len = torch.zeros(batch_size, dtype=torch.long)
+            self._queue_fill = torch.zeros(batch_size, dtype=torch.long)
+        replan = self._queue_len == 0
+        max_p = torch.full((batch_size,), float("nan"))
+        reasons = ["queued"] * batch_size
+        if replan.any():
+            chunk_env = self.nominal_post(self.chunker.chunk(nom_in)).cpu()
+            if chunk_env.dim() != 3 or chunk_env.shape[1] == 0 or chunk_env.shape[0] != batch_size:
+                raise ValueError(f"empty or malformed nominal chunk {tuple(chunk_env.shape)}")
+            if not torch.isfinite(chunk_env).all():
+                raise ValueError("the nominal chunk contains NaN/inf")
+            scores = chunk_max_failure_probability(
+                self.world_model.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
+                cfg.action_stride, cfg.rollout_horizon,
+            ).cpu()
+            verdict = mps_verdict(scores, cfg.eps if cfg.enabled else 1.0)
+            n = min(cfg.n_execute, chunk_env.shape[1])
+            for b in torch.nonzero(replan).flatten().tolist():
+                max_p[b] = verdict.max_p_fail[b]
+                if bool(verdict.accepted[b]):
+                    self._queue[b, :n] = chunk_env[b, :n]
+                    self._queue_len[b] = self._queue_fill[b] = n
+                    reasons[b] = "accepted"
+                else:
+                    reasons[b] = f"max_p_fail {float(verdict.max_p_fail[b]):.3f} >= eps {cfg.eps:.3f}"
+        have = self._queue_len > 0
+        fallback, degraded = self._fallback(batch_size, features) if (~have).any() else (None, None)
+        action = torch.empty(batch_size, self.action_dim)
+        for b in range(batch_size):
+            if have[b]:
+                action[b] = self._queue[b, self._queue_fill[b] - self._queue_len[b]]
+                self._queue_len[b] -= 1
+            else:
+                action[b] = fallback[b]
+                if degraded:
+                    reasons[b] += f" ({degraded})"
+        info.update(intervened=(~have).tolist(), reason=reasons, replanned=replan.tolist(),
+                    max_p_fail=max_p.tolist())
+        return action, info
+
+    def _decide_least_restrictive(self, nom_in, features, batch_size: int, info: dict) -> tuple[Tensor, dict]:
+        nominal_env = self.nominal_post(self.nominal.select_action(nom_in)).cpu()
+        decision = self.hj.decide(features, self._to_wm(nominal_env), self.config.q_eps)
+        action = torch.where(decision.intervened[:, None].cpu(), self._from_wm(decision.action).cpu(), nominal_env)
+        info.update(intervened=decision.intervened.tolist(), reason=[str(r) for r in decision.reason],
+                    q_value=decision.q_value.tolist())
+        return action, info
+
+    # ------------------------------------------------------------------ one self-contained folder
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Sub-models in sub-folders (each with its processors); the shield's own config at the top."""
+        save_directory = Path(save_directory)
+        parts = [(NOMINAL_DIR, self.nominal, self.nominal_pre, self.nominal_post),
+                 (WORLD_MODEL_DIR, self.world_model, self.wm_pre, self.wm_post)]
+        if self.hj_policy is not None:
+            parts.append((HJ_DIR, self.hj_policy, self.hj_pre, self.hj_post))
+        for sub, policy, pre, post in parts:
+            target = save_directory / sub
+            policy.save_pretrained(target)
+            pre.save_pretrained(target)
+            post.save_pretrained(target)
+        cfg = self.config
+        hj_saved = None
+        if self.hj_policy is not None:
+            hj_saved = HJ_DIR
+        elif cfg.hj_path is not None:
+            hj_saved = HJ_FILE
+            if Path(cfg.hj_path).resolve() != (save_directory / HJ_FILE).resolve():
+                shutil.copyfile(cfg.hj_path, save_directory / HJ_FILE)
+        saved = SafetyShieldConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
+                                      "nominal_path": NOMINAL_DIR, "world_model_path": WORLD_MODEL_DIR,
+                                      "hj_path": hj_saved})
+        saved._save_pretrained(save_directory)
+        from .processor_safety_shield import make_safety_shield_pre_post_processors
+
+        for pipeline in make_safety_shield_pre_post_processors(saved):
+            pipeline.save_pretrained(save_directory)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: SafetyShieldConfig | None = None,
+                        **kwargs: Any) -> SafetyShieldPolicy:
+        folder = Path(pretrained_name_or_path)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"{folder} is not a saved safety_shield folder")
+        config = config or PreTrainedConfig.from_pretrained(folder)
+        for attr in ("nominal_path", "world_model_path", "hj_path"):
+            value = getattr(config, attr)
+            if value is not None and not Path(value).is_absolute():
+                setattr(config, attr, str(folder / value))
+        missing = [p for p in (config.nominal_path, config.world_model_path) if not Path(p).is_dir()]
+        if config.hj_path is not None and not Path(config.hj_path).exists():
+            missing.append(config.hj_path)
+        if missing:
+            raise FileNotFoundError(f"the shield folder {folder} lacks {missing}: it is not self-contained")
+        config.pretrained_path = folder
+        return cls(config).eval()
