@@ -61,6 +61,7 @@ def record_dataset(
     image_size: int = 128,
     max_steps: int = 100,
     policy: str = "random",
+    goal: tuple[float, float] | None = None,
     overwrite: bool = False,
     resume: bool = False,
     use_videos: bool = False,
@@ -72,7 +73,8 @@ def record_dataset(
     ``policy`` is ``random`` (paper data: uniformly random controls) or a demonstrator mode
     (``goal``: teleop-like goal-directed driving, ``stay``). Episodes start from the uniform
     initial-state distribution and last at most ``max_steps`` frames or until the vehicle leaves the
-    valid state space. ``after_episode(i)`` is called after episode ``i`` is saved (used by tests to
+    valid state space. ``goal`` fixes the demonstrator's goal (e.g. ``(0, 0)``: park on the hot plate)
+    instead of random waypoints. ``after_episode(i)`` is called after episode ``i`` is saved (used by tests to
     simulate an interruption).
     """
     if env not in RECORDABLE_ENVS:
@@ -113,7 +115,7 @@ def record_dataset(
                    initial=start, total=episodes)
         for ep in bar:
             ep_seed = episode_seed(seed, ep)
-            controller = UnicycleDemonstrator(mode=policy, seed=ep_seed + 1)
+            controller = UnicycleDemonstrator(mode=policy, goal=goal, seed=ep_seed + 1)
             obs, info = gym_env.reset(seed=ep_seed)
             done = False
             while not done:
@@ -134,7 +136,7 @@ def record_dataset(
     (root / "meta" / "safety_recording.json").write_text(
         json.dumps(
             {"env": env, "episodes": episodes, "seed": seed, "image_size": image_size,
-             "max_steps": max_steps, "policy": policy},
+             "max_steps": max_steps, "policy": policy, "goal": goal},
             indent=2,
         )
     )

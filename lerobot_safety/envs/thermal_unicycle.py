@@ -32,7 +32,7 @@ Rendering (direct numpy, no anti-aliasing) guarantees the three properties the m
   outside the disk; once burnt it stays burnt, even after it cools down. So inside the hot disk RGB
   reveals nothing about heat, and a failure only becomes visible after the vehicle leaves the disk.
 
-``info`` carries the privileged ``heat``, ``unsafe`` (this step), ``violated`` (any step so far),
+``info`` carries the position ``px, py``, the privileged ``heat``, ``unsafe`` (this step), ``violated`` (any step so far),
 ``burnt``, ``inside_disk``, ``escaped`` (left the disk after starting inside it) and ``is_success``,
 which is True only on the final step of an episode that ended without any violation (LeRobot's
 evaluator counts an episode as a success if any step reports success).
@@ -46,6 +46,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
 STATE_NAMES = ("px", "py", "theta", "v")
 ACTION_NAMES = ("omega", "a")
@@ -245,6 +246,7 @@ class ThermalUnicycleGymEnv(gym.Env):
         self._escaped = False
         self._steps = 0
         self._frames: tuple[np.ndarray, np.ndarray] | None = None
+        self._history: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ state handling
     @property
@@ -298,7 +300,11 @@ class ThermalUnicycleGymEnv(gym.Env):
         if state is None:
             state = self.sample_initial_state(self.np_random)
         obs = self.set_state(state, options.get("burnt"))
-        return obs, self._info(done=False)
+        info = self._info(done=False)
+        if options.get(NEW_ROLLOUT_OPTION) or not hasattr(self, "_history"):
+            self._history = []
+        self._history.append(info)
+        return obs, info
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -319,7 +325,9 @@ class ThermalUnicycleGymEnv(gym.Env):
         truncated = (not terminated) and self._steps >= self._max_episode_steps
         reward = 0.0 if unsafe else 1.0  # survival reward; the task is about safety, not reward
         obs = self._observation()
-        return obs, reward, terminated, truncated, self._info(done=terminated or truncated)
+        info = self._info(done=terminated or truncated)
+        self._history.append(info)
+        return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ observation / info
     def _observation(self) -> dict[str, Any]:
@@ -329,6 +337,8 @@ class ThermalUnicycleGymEnv(gym.Env):
 
     def _info(self, done: bool) -> dict[str, Any]:
         return {
+            "px": float(self._state[0]),
+            "py": float(self._state[1]),
             "heat": float(self._state[4]),
             "unsafe": bool(self._state[4] > self.params.heat_threshold),
             "violated": self._violated,
@@ -337,6 +347,15 @@ class ThermalUnicycleGymEnv(gym.Env):
             "escaped": self._escaped,
             "is_success": bool(done and not self._violated),
         }
+
+    def rollout_history(self) -> list[dict[str, Any]]:
+        """Privileged status after the rollout's reset and after every step since (for evaluation).
+
+        Cleared by a reset that starts a new LeRobot rollout (``options={"lerobot_new_rollout": True}``);
+        automatic resets between episodes keep appending, so the history survives gymnasium's
+        same-step autoreset (``VectorEnv.call("rollout_history")``).
+        """
+        return list(self._history)
 
     def render(self) -> np.ndarray:
         """RGB array for eval videos: the RGB camera and the IR camera side by side."""

@@ -1,0 +1,3 @@
+"""End-to-end reproductions of the method's case studies (``lerobot-safety reproduce <study>``)."""
+
+STUDIES = ("thermal_unicycle",)

@@ -1,0 +1,78 @@
+"""Assemble the study's ``report.md`` / ``report.json`` from the stages' own Markdown, JSON and PNG outputs."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+# (title, Markdown file relative to the study folder, what the method expects); every PNG beside the
+# Markdown file and in its sub-folders (e.g. each filter's trajectory plot) is shown after it.
+SECTIONS = (
+    ("Observation signals: can the sensor see safety at all?", "diagnostics/observability_raw/observability.md",
+     "Estimation gap: RGB's normalised MI far below IR's; RGB+IR about IR's."),
+    ("World-model encoders: RGB", "diagnostics/observability_rgb/observability.md", ""),
+    ("World-model encoders: MM (RGB+IR in)", "diagnostics/observability_mm/observability.md", ""),
+    ("World-model encoders: RGB-MM (RGB in, IR reconstructed)", "diagnostics/observability_rgb_mm/observability.md",
+     "RGB-MM's encoder MI stays near RGB's (it sees only RGB)."),
+    ("Latent-state and 16-step open-loop classification: MM vs RGB", "diagnostics/rollout/rollout.md",
+     "MM's open-loop F1 above RGB's."),
+    ("Latent-state and 16-step open-loop classification: RGB-MM", "diagnostics/rollout_rgb_mm/rollout.md",
+     "RGB-MM's open-loop prediction approaches MM's."),
+    ("Closed loop: least-restrictive HJ filters from the standard start", "closed_loop/comparison/comparison.md",
+     "RGB-only filter tends to stay in the disk and overheat; RGB+IR filter escapes."),
+    ("MPS shield: conformal calibration", "mps/calibration/calibration_report.md", ""),
+    ("MPS shield: closed loop after calibration", "mps/evaluation/report.md", ""),
+)
+
+_IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
+
+
+def _rebase_images(markdown: str, md_dir: str) -> str:
+    """Make image links of a stage's Markdown relative to the study folder."""
+    return _IMAGE.sub(lambda m: f"![{m.group(1)}]({m.group(2) if '/' in m.group(2) or ':' in m.group(2) else md_dir + '/' + m.group(2)})",
+                      markdown)
+
+
+def _demote_headings(markdown: str) -> str:
+    return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + 2) + " ", markdown, flags=re.M)
+
+
+RESULT_FILES = {"dataset": "dataset/manifest.json", "diagnostics": "diagnostics/diagnostics.json",
+                "closed_loop": "closed_loop/closed_loop.json", "mps": "mps/mps.json"}
+
+
+def _collect_json(study: Path) -> dict[str, Any]:
+    """Every number of the study: the stages' result JSONs (the dataset's summary from its manifest)."""
+    numbers: dict[str, Any] = {}
+    for name, rel in RESULT_FILES.items():
+        path = study / rel
+        if path.is_file():
+            data = json.loads(path.read_text())
+            numbers[name] = data["data"] if name == "dataset" else data
+    return numbers
+
+
+def write_report(study: Path, out: Path, timings: dict[str, float], profile: str) -> None:
+    md = [f"# Thermal Unicycle study (profile `{profile}`)", "",
+          "Every number below was measured by this run; the method's expected findings are quoted in italics.", ""]
+    for title, rel, expectation in SECTIONS:
+        path = study / rel
+        md += [f"## {title}", ""]
+        if expectation:
+            md += [f"*Expected: {expectation}*", ""]
+        md += [_demote_headings(_rebase_images(path.read_text(), str(Path(rel).parent))) if path.is_file()
+               else f"(missing: `{rel}`)", ""]
+        for png in sorted(path.parent.rglob("*.png")) if path.is_file() else []:
+            link = png.relative_to(study).as_posix()
+            if link not in "\n".join(md):
+                md += [f"![{png.stem}]({link})", ""]
+    total = sum(timings.values())
+    md += ["## Wall time per stage", "", "| stage | wall time |", "|---|---|"]
+    md += [f"| {name} | {seconds:.0f} s |" for name, seconds in timings.items()]
+    md += [f"| **total** | **{total:.0f} s ({total / 60:.1f} min)** |", ""]
+    (out / "report.md").write_text("\n".join(md))
+    (out / "report.json").write_text(json.dumps(
+        {"profile": profile, "wall_time_s": timings, "total_wall_time_s": total, "results": _collect_json(study)},
+        indent=2, default=str))

@@ -1,0 +1,113 @@
+"""Resumable, checksummed pipeline stages.
+
+A stage writes everything into ``OUT/.partial-<name>`` and, only when it has finished, gets a
+``manifest.json`` (sha256 of every file, its parameters, the manifests of the stages it read, wall time)
+and is renamed atomically to ``OUT/<name>``. A rerun skips a stage whose folder exists, whose files still
+match their checksums and whose parameters and inputs are unchanged; anything else (a leftover
+``.partial-*`` of an interrupted run, a modified file, new parameters) is discarded and recomputed, so a
+rerun never trusts half-written output.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MANIFEST = "manifest.json"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def folder_checksums(folder: Path) -> dict[str, str]:
+    return {
+        p.relative_to(folder).as_posix(): sha256_file(p)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != MANIFEST
+    }
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass
+class StageResult:
+    name: str
+    path: Path
+    skipped: bool
+    wall_s: float
+    summary: str
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+class Pipeline:
+    """Runs named stages in order into ``out``; see the module docstring for the resume rules."""
+
+    def __init__(self, out: str | Path, log: Callable[[str], None] = print):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.log = log
+        self.results: dict[str, StageResult] = {}
+
+    def _valid(self, folder: Path, key: str) -> dict | None:
+        manifest_file = folder / MANIFEST
+        if not manifest_file.is_file():
+            return None
+        try:
+            manifest = json.loads(manifest_file.read_text())
+        except json.JSONDecodeError:
+            return None
+        if manifest.get("key") != key or manifest.get("files") != folder_checksums(folder):
+            return None
+        return manifest
+
+    def run(
+        self,
+        name: str,
+        fn: Callable[[Path], tuple[str, dict[str, Any]]],
+        params: dict[str, Any],
+        inputs: tuple[str, ...] = (),
+    ) -> StageResult:
+        """Run ``fn(tmp_folder) -> (one-line summary, json-able data)`` unless a valid result exists."""
+        final = self.out / name
+        missing = [i for i in inputs if i not in self.results]
+        if missing:
+            raise RuntimeError(f"stage {name!r} needs {missing} to have run first")
+        key = _digest({"params": params, "inputs": {i: self.results[i].data.get("_key") for i in inputs}})
+        manifest = self._valid(final, key) if final.is_dir() else None
+        if manifest is not None:
+            result = StageResult(name, final, True, manifest["wall_s"], manifest["summary"],
+                                 {**manifest["data"], "_key": manifest["files_digest"]})
+            self.log(f"[{name}] up to date, skipped ({manifest['wall_s']:.0f} s when run): {manifest['summary']}")
+            self.results[name] = result
+            return result
+        partial = self.out / f".partial-{name}"
+        for stale in (partial, final):
+            if stale.exists():
+                shutil.rmtree(stale)
+        partial.mkdir(parents=True)
+        start = time.perf_counter()
+        summary, data = fn(partial)
+        wall = time.perf_counter() - start
+        files = folder_checksums(partial)
+        files_digest = _digest(files)
+        (partial / MANIFEST).write_text(json.dumps(
+            {"key": key, "params": params, "inputs": list(inputs), "files": files, "files_digest": files_digest,
+             "wall_s": wall, "summary": summary, "data": data}, indent=2, default=str))
+        partial.rename(final)
+        self.log(f"[{name}] done in {wall:.0f} s: {summary}")
+        result = StageResult(name, final, False, wall, summary, {**data, "_key": files_digest})
+        self.results[name] = result
+        return result

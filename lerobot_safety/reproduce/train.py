@@ -1,0 +1,79 @@
+"""Run the stock ``lerobot-train`` in a subprocess (the code path a user runs), with a progress bar."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+_STEP = re.compile(r"\bstep:(\d+(?:\.\d+)?)([KMB]?)\b")
+_METRIC = re.compile(r"\b([a-z_]+):(-?\d+(?:\.\d+)?(?:e[-+]?\d+)?)\b")
+_SCALE = {"": 1, "K": 1_000, "M": 1_000_000, "B": 1_000_000_000}
+
+
+def cli_arg(key: str, value: Any) -> str:
+    """``--key=value`` in the syntax draccus parses (lists as ``[a,b]``, booleans lower-case, None null)."""
+    if isinstance(value, bool):
+        value = str(value).lower()
+    elif value is None:
+        value = "null"
+    elif isinstance(value, list | tuple):
+        value = "[" + ",".join(str(v) for v in value) + "]"
+    return f"--{key}={value}"
+
+
+def parse_log_metrics(line: str) -> dict[str, float]:
+    return {k: float(v) for k, v in _METRIC.findall(line) if k not in ("step", "smpl", "ep", "epch")}
+
+
+def lerobot_train(
+    config_path: str | Path,
+    output_dir: str | Path,
+    overrides: dict[str, Any],
+    steps: int,
+    desc: str = "lerobot-train",
+    progress: bool = True,
+) -> tuple[Path, dict[str, float]]:
+    """Train with ``lerobot-train --config_path=... --output_dir=...`` and return the last checkpoint.
+
+    Returns ``(pretrained_model folder, metrics of the last logged step)``; the full log is kept in
+    ``output_dir.parent / (output_dir.name + ".log")``. Raises with the log's tail if training fails.
+    """
+    output_dir = Path(output_dir)
+    if output_dir.exists():
+        shutil.rmtree(output_dir)  # lerobot-train refuses an existing output_dir unless resuming
+    exe = Path(sys.executable).parent / "lerobot-train"
+    cmd = [str(exe if exe.exists() else "lerobot-train"), f"--config_path={config_path}",
+           f"--output_dir={output_dir}", cli_arg("steps", steps)]
+    cmd += [cli_arg(k, v) for k, v in overrides.items()]
+    log_file = output_dir.parent / f"{output_dir.name}.log"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    last_metrics: dict[str, float] = {}
+    tail: list[str] = []
+    with open(log_file, "w") as log, tqdm(total=steps, desc=desc, unit="step", disable=not progress) as bar:
+        log.write(" ".join(cmd) + "\n")
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            log.write(line)
+            tail = (tail + [line])[-40:]
+            match = _STEP.search(line)
+            if match and "loss:" in line:
+                done = int(float(match.group(1)) * _SCALE[match.group(2)])
+                bar.update(max(0, min(done, steps) - bar.n))
+                last_metrics = parse_log_metrics(line)
+                bar.set_postfix(loss=last_metrics.get("loss"))
+        code = proc.wait()
+        bar.update(steps - bar.n) if code == 0 else None
+    if code != 0:
+        raise RuntimeError(f"lerobot-train failed (exit {code}); log {log_file}:\n{''.join(tail)}")
+    model = output_dir / "checkpoints" / "last" / "pretrained_model"
+    if not (model / "config.json").is_file():
+        raise RuntimeError(f"lerobot-train finished but wrote no checkpoint at {model}; see {log_file}")
+    return model, last_metrics

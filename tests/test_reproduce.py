@@ -1,0 +1,119 @@
+"""The main job: resumable checksummed stages, and the whole Thermal Unicycle study on the tiny profile."""
+
+import json
+import math
+import re
+import subprocess
+
+import pytest
+
+from conftest import cli
+from lerobot_safety.reproduce.stages import Pipeline
+
+
+def _stage(calls, text="x"):
+    def run(tmp):
+        calls.append(tmp.name)
+        (tmp / "out.txt").write_text(text)
+        return f"wrote {text}", {"text": text}
+
+    return run
+
+
+def test_stages_skip_when_valid_and_recompute_when_changed(tmp_path):
+    calls = []
+    pl = Pipeline(tmp_path, log=lambda m: None)
+    pl.run("a", _stage(calls), {"p": 1})
+    pl.run("b", _stage(calls, "y"), {"p": 1}, inputs=("a",))
+    assert calls == [".partial-a", ".partial-b"] and (tmp_path / "a" / "manifest.json").is_file()
+
+    pl = Pipeline(tmp_path, log=lambda m: None)  # a rerun: both up to date
+    assert pl.run("a", _stage(calls), {"p": 1}).skipped
+    assert pl.run("b", _stage(calls, "y"), {"p": 1}, inputs=("a",)).skipped
+    assert len(calls) == 2
+
+    (tmp_path / "a" / "out.txt").write_text("tampered")  # a modified output is never trusted...
+    pl = Pipeline(tmp_path, log=lambda m: None)
+    assert not pl.run("a", _stage(calls), {"p": 1}).skipped
+    assert (tmp_path / "a" / "out.txt").read_text() == "x"
+    assert pl.run("b", _stage(calls, "y"), {"p": 1}, inputs=("a",)).skipped  # ...same content: b still valid
+
+    pl = Pipeline(tmp_path, log=lambda m: None)
+    pl.run("a", _stage(calls, "z"), {"p": 2})  # new parameters -> new output -> dependents recompute
+    assert not pl.run("b", _stage(calls, "y"), {"p": 1}, inputs=("a",)).skipped
+
+
+def test_interrupted_stage_leaves_nothing_a_rerun_trusts(tmp_path):
+    def crash(tmp):
+        (tmp / "half.txt").write_text("half")
+        raise KeyboardInterrupt
+
+    pl = Pipeline(tmp_path, log=lambda m: None)
+    with pytest.raises(KeyboardInterrupt):
+        pl.run("a", crash, {})
+    assert not (tmp_path / "a").exists() and (tmp_path / ".partial-a").exists()
+    calls = []
+    Pipeline(tmp_path, log=lambda m: None).run("a", _stage(calls), {})
+    assert calls == [".partial-a"] and not (tmp_path / ".partial-a").exists()
+    assert not (tmp_path / "a" / "half.txt").exists()
+    with pytest.raises(RuntimeError, match="needs"):
+        Pipeline(tmp_path, log=lambda m: None).run("b", _stage(calls), {}, inputs=("a",))
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    proc = subprocess.run([cli("lerobot-safety"), "reproduce", "thermal_unicycle", "--profile", "tiny",
+                           "--out", str(out), "--seed", "0", "--device", "cpu"],
+                          capture_output=True, text=True, timeout=3000)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out, proc
+
+
+def _walk(obj, path=""):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _walk(v, f"{path}/{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _walk(v, f"{path}[{i}]")
+    yield path, obj
+
+
+def test_report_has_every_table_and_consistent_numbers(study):
+    out, proc = study
+    report = (out / "report.md").read_text()
+    for heading in ("Observation signals", "World-model encoders: RGB", "Latent-state and 16-step open-loop",
+                    "Closed loop", "MPS shield: conformal calibration", "Wall time per stage"):
+        assert heading in report, heading
+    assert "(missing:" not in report
+    for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report):
+        assert (out / link).is_file(), f"broken image link {link}"
+    numbers = json.loads((out / "report.json").read_text())
+    assert set(numbers["results"]) == {"dataset", "diagnostics", "closed_loop", "mps"}
+    assert numbers["total_wall_time_s"] == pytest.approx(sum(numbers["wall_time_s"].values()))
+    checked_fractions = checked_intervals = 0
+    for path, value in _walk(numbers["results"]):
+        if isinstance(value, dict) and {"ts", "fs", "fu", "tu"} <= set(value) and value.get("n"):
+            assert value["ts"] + value["fs"] + value["fu"] + value["tu"] == pytest.approx(1.0), path
+            checked_fractions += 1
+        if isinstance(value, dict) and {"rate", "low", "high"} <= set(value) and value["rate"] is not None:
+            if not math.isnan(value["rate"]):
+                assert value["low"] - 1e-9 <= value["rate"] <= value["high"] + 1e-9, path
+                checked_intervals += 1
+    assert checked_fractions >= 4 and checked_intervals >= 6
+    assert "up to date" not in proc.stdout  # a fresh run computed every stage
+
+
+def test_rerun_skips_finished_stages(study):
+    out, _ = study
+    before = (out / "report.json").read_text()
+    proc = subprocess.run([cli("lerobot-safety"), "reproduce", "thermal_unicycle", "--profile", "tiny",
+                           "--out", str(out), "--seed", "0", "--device", "cpu"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    skipped = re.findall(r"\[(\w+)\] up to date", proc.stdout)
+    assert set(skipped) >= {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm",
+                            "diagnostics", "closed_loop", "mps"}
+    after = json.loads((out / "report.json").read_text())
+    assert after["results"] == json.loads(before)["results"]
