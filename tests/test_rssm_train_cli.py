@@ -12,13 +12,11 @@ import json
 import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
 from conftest import REPO_ROOT, cli
 
 pytestmark = pytest.mark.slow
@@ -47,6 +45,7 @@ def _env() -> dict[str, str]:
 
 def _train(*args: str, timeout: int = 400) -> str:
     proc = subprocess.run([cli("lerobot-train"), *args], env=_env(), capture_output=True, text=True, timeout=timeout,
+                          check=False,
                           cwd=REPO_ROOT)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, f"lerobot-train failed ({proc.returncode}):\n{out[-6000:]}"
@@ -80,36 +79,39 @@ def _checkpoint(out_dir: Path, step: int) -> Path:
     return out_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
 
 
-def evaluate_on_val(model_dir: Path, dataset_root: Path) -> dict[str, float]:
-    """Independent evaluation: cut every validation episode into consecutive seq_len windows, filter them with
-    the checkpoint's RSSM and compare sign(l) with the labels over all real frames."""
+def load_episodes(dataset_root: Path, episodes: list[int]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Every frame of ``episodes`` (images as float CxHxW in [0, 1]) and the episode index of each frame."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root, episodes=episodes)
+    table = ds.hf_dataset.with_format("torch")
+    keys = ["observation.images.rgb", "observation.images.ir", "observation.failure", "action"]
+    data = {k: torch.stack(list(table[k])) for k in keys}
+    for k in keys[:2]:  # the raw table holds uint8 images; lerobot-train divides by 255 the same way
+        assert data[k].dtype == torch.uint8 and data[k].shape[1] == 3, (k, data[k].dtype, data[k].shape)
+        data[k] = data[k].float() / 255.0
+    return data, torch.as_tensor(np.asarray(ds.hf_dataset["episode_index"]))
+
+
+def evaluate(model_dir: Path, data: dict[str, torch.Tensor], episode: torch.Tensor) -> dict[str, float]:
+    """Independent evaluation: cut every episode into consecutive seq_len windows, filter them with the
+    checkpoint's RSSM (after its saved preprocessor) and compare sign(l) with the labels on every frame."""
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot_policy_safety.modeling_safety_rssm import SafetyRSSMPolicy
 
     policy = SafetyRSSMPolicy.from_pretrained(model_dir)
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(model_dir))
     cfg = policy.config
-    ds = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root, episodes=cfg.val_episodes)
-    keys = [*cfg.input_keys, *cfg.target_keys, "action", cfg.failure_key]
-    frames = ds.hf_dataset.with_format("torch")
-    columns = {k: torch.stack(list(frames[k])) for k in dict.fromkeys(keys) if not k.startswith("observation.images")}
-    images = {k: torch.stack([ds[i][k] for i in range(len(ds))]) for k in dict.fromkeys(keys) if k.startswith("observation.images")}
-    episode = torch.as_tensor(np.asarray(ds.hf_dataset["episode_index"]))
-    data = {**columns, **images}
-    margins, labels, losses = [], [], []
+    windows = []
+    for e in episode.unique():
+        idx = (episode == e).nonzero()[:, 0]
+        windows += [idx[s : s + cfg.seq_len] for s in range(0, len(idx) - cfg.seq_len + 1, cfg.seq_len)]
+    windows = torch.stack(windows)  # [W, seq_len] frame indices, every window inside one episode
+    batch = pre({k: v[windows] for k, v in data.items()})
+    failure = batch[cfg.failure_key].reshape(windows.shape)
     with torch.no_grad():
-        for e in episode.unique():
-            idx = (episode == e).nonzero()[:, 0]
-            for start in range(0, len(idx) - cfg.seq_len + 1, cfg.seq_len):
-                window = idx[start : start + cfg.seq_len]
-                batch = pre({k: v[window][None] for k, v in data.items()})
-                obs = policy.observations(batch)
-                failure = batch[cfg.failure_key].reshape(1, -1)
-                res = policy.model.loss(obs, batch["action"], failure, sample=False)
-                margins.append(res.margin.reshape(-1))
-                labels.append(failure.reshape(-1) > 0.5)
-                losses.append(float(res.loss))
+        res = policy.model.loss(policy.observations(batch), batch["action"], failure, sample=False)
+    margins, labels, losses = [res.margin.reshape(-1)], [failure.reshape(-1) > 0.5], [float(res.loss)]
     margin, unsafe = torch.cat(margins), torch.cat(labels)
     tpr = float(((margin < 0) & unsafe).sum() / unsafe.sum())
     tnr = float(((margin >= 0) & ~unsafe).sum() / (~unsafe).sum())
@@ -136,12 +138,14 @@ def test_stock_lerobot_train_learns_the_world_model_and_margin(trained, rssm_dat
     assert val_loss[-1] < 0.5 * val_loss[0], f"validation loss did not decrease: {val_loss}"
 
     # independent evaluation of the checkpoints on the validation episodes
-    early = evaluate_on_val(_checkpoint(out_dir, SAVE_FREQ), rssm_dataset)
-    late = evaluate_on_val(final, rssm_dataset)
+    data, episode = load_episodes(rssm_dataset, config["val_episodes"])
+    early = evaluate(_checkpoint(out_dir, SAVE_FREQ), data, episode)
+    late = evaluate(final, data, episode)
     print(f"\nvalidation after {SAVE_FREQ} steps: {early}\nvalidation after {STEPS} steps: {late}")
     assert late["n_unsafe"] >= 50 and late["n"] - late["n_unsafe"] >= 50, "precondition: both classes in validation"
     assert late["loss"] < early["loss"]
-    # chance is 0.5 balanced accuracy; always predicting the majority class (safe) also scores 0.5
+    # chance is 0.5 balanced accuracy; always predicting the majority class (safe, ~80% of the frames) also
+    # scores 0.5. (This tiny run reached 0.72 in our runs; the threshold leaves room for seed / thread noise.)
     assert late["bal_acc"] >= 0.6, late
     assert late["tpr"] > 0.3 and late["tnr"] > 0.3, late
 

@@ -65,7 +65,7 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {
     "cpu": Profile(
-        name="cpu", image_size=32, episodes=240, heldout_fraction=0.2, wm_profile="cpu", wm_steps=1500,
+        name="cpu", image_size=32, episodes=240, heldout_fraction=0.2, wm_profile="cpu", wm_steps=300,
         hj_steps=1500, closed_loop_episodes=20, episode_length=200, probe_seeds=5, rollout_max_windows=2000,
         demo_episodes=40, nominal_steps=1500, calibration_alpha=0.12, calibration_episodes=10,
         heldout_calibration_episodes=10, shield_eval_episodes=10,

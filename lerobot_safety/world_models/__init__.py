@@ -5,22 +5,26 @@
 """
 
 from lerobot_safety.world_models.rssm import (
+    CNN_NORMS,
     RSSM,
     STATE_MODALITY,
     LatentState,
     RSSMConfig,
     RSSMLossOutput,
+    conv_norm,
     diag_gaussian_kl,
     hinge_margin_loss,
     margin_sign_metrics,
 )
 
 __all__ = [
+    "CNN_NORMS",
     "RSSM",
     "STATE_MODALITY",
     "LatentState",
     "RSSMConfig",
     "RSSMLossOutput",
+    "conv_norm",
     "diag_gaussian_kl",
     "hinge_margin_loss",
     "margin_sign_metrics",

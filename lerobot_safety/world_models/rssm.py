@@ -80,9 +80,11 @@ __all__ = [
 STATE_MODALITY = "state"
 """Conventional name of the proprioceptive vector modality (``observation.state``)."""
 
-CNN_NORMS = ("group", "channel")
-"""Norm after every (transposed) convolution: ``group`` = GroupNorm with one group (LayerNorm over C, H, W
-of each map), ``channel`` = DreamerV3's LayerNorm over the channels of each pixel."""
+CNN_NORMS = ("channel", "group")
+"""Norm after every (transposed) convolution: ``channel`` = DreamerV3's LayerNorm over the channels of each
+pixel (the default), ``group`` = GroupNorm with one group (LayerNorm over C, H, W of each map; used by the
+shipped configs, see :func:`conv_norm`). Both have a weight and a bias of shape ``[C]``, so a checkpoint
+always loads with the norm its config names."""
 
 
 # --------------------------------------------------------------------------------------------- config
@@ -103,7 +105,7 @@ class RSSMConfig:
     # encoder / decoder
     cnn_depth: int = 32
     cnn_multipliers: tuple[int, ...] = (1, 2, 4, 8)
-    cnn_norm: str = "group"
+    cnn_norm: str = "channel"
     mlp_layers: int = 5
     mlp_units: int = 512
     # latent dynamics
@@ -293,7 +295,7 @@ class ImageEncoder(nn.Module):
     """DreamerV3 CNN (stride-2 conv k4, channel LN, SiLU) flattened into an MLP: ``[N, C, H, W] -> [N, E]``."""
 
     def __init__(self, shape: tuple[int, int, int], depth: int, multipliers: Sequence[int], mlp_layers: int,
-                 mlp_units: int, norm: str = "group"):
+                 mlp_units: int, norm: str = "channel"):
         super().__init__()
         c, h, w = shape
         layers: list[nn.Module] = []
@@ -315,7 +317,7 @@ class ImageDecoder(nn.Module):
     """DreamerV3 image decoder: Linear to the coarsest map, then mirrored stride-2 transposed convs."""
 
     def __init__(self, feature_dim: int, shape: tuple[int, int, int], depth: int, multipliers: Sequence[int],
-                 norm: str = "group"):
+                 norm: str = "channel"):
         super().__init__()
         c_out, h, w = shape
         stride = 2 ** len(multipliers)
