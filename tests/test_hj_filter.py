@@ -15,6 +15,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+from lerobot_safety.checkpoints import CheckpointMismatchError
 from lerobot_safety.hj import (
     DoubleIntegratorWall,
     FilterDecision,
@@ -436,9 +437,9 @@ def test_save_load_roundtrip_and_strict_keys(trained: HJTrainer, tmp_path):
     del state["critic.net.0.weight"]
     broken = tmp_path / "broken.safetensors"
     save_file(state, str(broken), metadata=metadata)
-    with pytest.raises(RuntimeError, match="missing keys"):
+    with pytest.raises(CheckpointMismatchError, match=r"missing: \['critic.net.0.weight'\]"):
         load_hj_networks(broken)
-    with pytest.raises(RuntimeError, match="missing keys"):
+    with pytest.raises(CheckpointMismatchError, match=r"missing: \['critic.net.0.weight'\]"):
         fresh.load(broken)
     with pytest.raises(FileNotFoundError):
         load_hj_networks(tmp_path / "nope.safetensors")

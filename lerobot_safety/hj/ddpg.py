@@ -78,6 +78,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from lerobot_safety.checkpoints import load_state_dict_strict
 from lerobot_safety.hj.dynamics import LatentDynamics, StartStates
 from lerobot_safety.hj.filter import HJSafetyFilter
 from lerobot_safety.hj.networks import HJNetworks
@@ -607,7 +608,7 @@ class HJTrainer:
     def load(self, path: str | Path) -> None:
         """Strictly load network weights saved by :meth:`save` (missing/unexpected keys raise)."""
         state, _ = _read_checkpoint(path)
-        _load_strict(self.networks, state)
+        load_state_dict_strict(self.networks, state, f"HJ checkpoint {path}")
 
     def make_filter(self, eps: float = 0.3, safe_default: Tensor | None = None) -> HJSafetyFilter:
         """An :class:`~lerobot_safety.hj.filter.HJSafetyFilter` on a deep copy of the online networks."""
@@ -648,20 +649,6 @@ def _read_checkpoint(path: str | Path) -> tuple[dict[str, Tensor], dict[str, str
     return load_file(str(path)), metadata
 
 
-def _load_strict(nets: HJNetworks, state: dict[str, Tensor]) -> None:
-    expected = nets.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    if missing or unexpected:
-        raise RuntimeError(
-            f"HJ checkpoint does not match the networks: missing keys {missing}, unexpected {unexpected}"
-        )
-    bad = [k for k in expected if expected[k].shape != state[k].shape]
-    if bad:
-        raise RuntimeError(f"HJ checkpoint shape mismatch for {bad}")
-    nets.load_state_dict(state, strict=True)
-
-
 def load_hj_networks(
     path: str | Path, device: str | torch.device = "cpu"
 ) -> tuple[HJNetworks, HJConfig | None]:
@@ -674,7 +661,7 @@ def load_hj_networks(
         arch["critic_hidden_dims"],
         arch["actor_hidden_dims"],
     )
-    _load_strict(nets, state)  # also restores the action bounds (buffers)
+    load_state_dict_strict(nets, state, f"HJ checkpoint {path}")  # also restores the action bounds (buffers)
     config_dict = json.loads(metadata.get("config", "null"))
     config = HJConfig.from_dict(config_dict) if config_dict is not None else None
     return nets.to(device).eval(), config

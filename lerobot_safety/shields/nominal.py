@@ -15,32 +15,20 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_IMAGES
-from safetensors import safe_open
 from torch import Tensor
+
+from lerobot_safety.checkpoints import (  # noqa: F401  (re-exported: callers catch it from here)
+    CheckpointMismatchError,
+    IncompleteCheckpointError,
+    check_safetensors_file,
+)
 
 SAFETENSORS_NAME = "model.safetensors"
 
 
-class IncompleteCheckpointError(RuntimeError):
-    """A pretrained folder lacks weights (or has weights of another model)."""
-
-
 def check_checkpoint_complete(policy: torch.nn.Module, folder: str | Path) -> None:
     """Raise unless ``folder/model.safetensors`` holds exactly ``policy``'s state-dict keys and shapes."""
-    file = Path(folder) / SAFETENSORS_NAME
-    if not file.is_file():
-        raise IncompleteCheckpointError(f"{file} is missing: refusing to run a model with random weights")
-    with safe_open(str(file), framework="pt") as f:
-        shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118
-    expected = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
-    missing = sorted(set(expected) - set(shapes))
-    unexpected = sorted(set(shapes) - set(expected))
-    reshaped = sorted(k for k in set(shapes) & set(expected) if shapes[k] != expected[k])
-    if missing or unexpected or reshaped:
-        raise IncompleteCheckpointError(
-            f"{file} does not match its config: missing {missing[:6]}, unexpected {unexpected[:6]}, "
-            f"shape mismatch {reshaped[:6]}"
-        )
+    check_safetensors_file(policy, Path(folder) / SAFETENSORS_NAME)
 
 
 def load_policy_strict(folder: str | Path, device: str = "cpu") -> tuple[PreTrainedPolicy, Any, Any]:

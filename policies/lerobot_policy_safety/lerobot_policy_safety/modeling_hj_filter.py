@@ -70,6 +70,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save_model as save_model_as_safetensor
 from torch import Tensor
 
+from lerobot_safety.checkpoints import load_state_dict_strict
 from lerobot_safety.hj import (
     HJNetworks,
     HJSafetyFilter,
@@ -336,14 +337,5 @@ class HJFilterPolicy(PreTrainedPolicy):
     def _load_as_safetensor(cls, model: HJFilterPolicy, model_file: str, map_location: str, strict: bool):
         """Strict whatever ``strict`` says (LeRobot passes ``strict=False``)."""
         state = load_file(model_file, device=str(map_location) if map_location else "cpu")
-        expected = model.state_dict()
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
-        reshaped = sorted(k for k in set(state) & set(expected) if tuple(state[k].shape) != tuple(expected[k].shape))
-        if missing or unexpected or reshaped:
-            raise IncompleteCheckpointError(
-                f"{model_file} does not match the hj_filter config: missing {missing[:8]}, "
-                f"unexpected {unexpected[:8]}, shape mismatch {reshaped[:8]}"
-            )
-        model.load_state_dict(state, strict=True)
+        load_state_dict_strict(model, state, f"hj_filter checkpoint {model_file}")
         return model

@@ -25,6 +25,7 @@ from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors.torch import load_file
 from torch import Tensor
 
+from lerobot_safety.checkpoints import CheckpointMismatchError, load_state_dict_strict  # noqa: F401
 from lerobot_safety.data.splits import split_episodes
 from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig
 
@@ -37,10 +38,6 @@ _LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("safe
 
 class WorldModelIsNotAPolicyError(RuntimeError):
     """Raised by ``select_action`` / ``predict_action_chunk`` of a bare world model."""
-
-
-class CheckpointMismatchError(RuntimeError):
-    """The checkpoint's weights do not match the model built from its config (missing / extra / reshaped)."""
 
 
 def rssm_config_from_policy_config(config: SafetyRSSMConfig) -> RSSMConfig:
@@ -164,19 +161,7 @@ class SafetyRSSMPolicy(PreTrainedPolicy):
         """Strict loading whatever ``strict`` says: LeRobot loads with ``strict=False``, which would leave
         missing weights at their random initialisation silently."""
         state = load_file(model_file, device=resolve_safetensors_device(map_location))
-        expected = model.state_dict()
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
-        reshaped = sorted(k for k in set(state) & set(expected) if tuple(state[k].shape) != tuple(expected[k].shape))
-        if missing or unexpected or reshaped:
-            details = "; ".join(
-                f"{what}: {keys[:8]}{' ...' if len(keys) > 8 else ''}"
-                for what, keys in (("missing", missing), ("unexpected", unexpected),
-                                   ("shape mismatch", [f"{k} {tuple(state[k].shape)} vs {tuple(expected[k].shape)}" for k in reshaped]))
-                if keys
-            )
-            raise CheckpointMismatchError(f"checkpoint {model_file} does not match the safety_rssm config: {details}")
-        model.load_state_dict(state, strict=True)
+        load_state_dict_strict(model, state, f"safety_rssm checkpoint {model_file}")
         return model
 
     # ------------------------------------------------------------------------- LeRobot API
