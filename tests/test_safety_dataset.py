@@ -168,3 +168,58 @@ def test_summary(tiny_unicycle_dataset):
     assert summary["unsafe_frame_fraction"] == pytest.approx(cols["observation.failure"].mean())
     meta = json.loads((tiny_unicycle_dataset / "meta" / "safety_recording.json").read_text())
     assert meta["seed"] == 7 and meta["episodes"] == 8
+
+
+@pytest.mark.parametrize("episodes", [None, [1, 4, 6]])
+def test_grouped_window_queries_return_exactly_lerobots_windows(tiny_unicycle_dataset, episodes):
+    """The installed grouped query gives the same tensors as LeRobot's per-key query, with fewer decodes,
+    for windows that share indices (world models), mixed windows (diffusion: 1 obs frame, 16 actions),
+    padding at episode ends and episode-filtered datasets (relative indices)."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    from lerobot_safety.data import window_queries
+
+    assert window_queries.install() and getattr(DatasetReader._query_hf_dataset, "_lerobot_safety_grouped", False)
+    keys = list(EXPECTED)
+    fps = LeRobotDataset(f"local/{tiny_unicycle_dataset.name}", root=tiny_unicycle_dataset).fps
+    same = {k: [i / fps for i in range(6)] for k in keys}
+    mixed = {**{k: [0.0] for k in keys if k != "action"}, "action": [i / fps for i in range(-1, 5)]}
+    for deltas in (same, mixed):
+        ds = LeRobotDataset(f"local/{tiny_unicycle_dataset.name}", root=tiny_unicycle_dataset,
+                            delta_timestamps=deltas, episodes=episodes)
+        picks = [0, 1, len(ds) // 2, len(ds) - 2, len(ds) - 1]
+        grouped = [ds[i] for i in picks]
+        decodes = _count_image_decodes(lambda: ds[picks[2]])
+        window_queries.uninstall()
+        try:
+            original = [ds[i] for i in picks]
+            original_decodes = _count_image_decodes(lambda: ds[picks[2]])
+        finally:
+            window_queries.install()
+        for a, b in zip(grouped, original, strict=True):
+            assert a.keys() == b.keys()
+            for k in a:
+                if isinstance(a[k], torch.Tensor):
+                    assert a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]), k
+                else:
+                    assert a[k] == b[k], k
+        assert decodes < original_decodes
+        if deltas is same:  # 2 image columns: 6 frames each for the window + the current row, nothing more
+            assert decodes == 2 * 6 + 2
+
+
+def _count_image_decodes(fn) -> int:
+    from unittest import mock
+
+    from datasets.features.image import Image
+
+    real = Image.decode_example
+    calls = []
+
+    def counting(self, *args, **kwargs):
+        calls.append(1)
+        return real(self, *args, **kwargs)
+
+    with mock.patch.object(Image, "decode_example", counting):
+        fn()
+    return len(calls)

@@ -1,4 +1,7 @@
-"""Safety datasets: schema, frame-by-frame writer, recording from simulation, trajectory splits."""
+"""Safety datasets: schema, frame-by-frame writer, recording from simulation, trajectory splits.
+
+Importing it installs :mod:`lerobot_safety.data.window_queries` (faster LeRobot window loading).
+"""
 
 from lerobot_safety.data.schema import (
     ENV_STATE_KEY,
@@ -10,6 +13,9 @@ from lerobot_safety.data.schema import (
 )
 from lerobot_safety.data.splits import load_splits, save_splits, split_episodes
 from lerobot_safety.data.writer import SafetyDatasetWriter
+from lerobot_safety.data import window_queries
+
+window_queries.install()
 
 __all__ = [
     "ENV_STATE_KEY",
