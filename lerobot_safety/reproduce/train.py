@@ -54,6 +54,9 @@ def lerobot_train(
     cmd += [cli_arg(k, v) for k, v in overrides.items()]
     log_file = output_dir.parent / f"{output_dir.name}.log"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    # Torch uses every core by default; with data-loader workers beside it that oversubscribes small
+    # machines badly (measured 2x slower updates on 2 cores). A user's own setting wins.
+    env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) // 2)))
     last_metrics: dict[str, float] = {}
     tail: list[str] = []
     with open(log_file, "w") as log, tqdm(total=steps, desc=desc, unit="step", disable=not progress) as bar:
