@@ -60,6 +60,24 @@ def test_interrupted_stage_leaves_nothing_a_rerun_trusts(tmp_path):
         Pipeline(tmp_path, log=lambda m: None).run("b", _stage(calls), {}, inputs=("a",))
 
 
+def test_finished_stage_never_points_at_its_temporary_folder(tmp_path):
+    def run(tmp):
+        (tmp / "sub").mkdir()
+        (tmp / "sub" / "report.md").write_text(f"policy: `{tmp / 'shield'}`")
+        (tmp / "weights.bin").write_bytes(str(tmp).encode())  # binary files are left alone
+        return f"evaluated {tmp / 'shield'}", {"path": str(tmp / "shield"), "nested": [str(tmp)]}
+
+    result = Pipeline(tmp_path, log=lambda m: None).run("mps", run, {})
+    final = tmp_path / "mps"
+    assert (final / "sub" / "report.md").read_text() == f"policy: `{final / 'shield'}`"
+    assert result.summary == f"evaluated {final / 'shield'}"
+    assert result.data["path"] == str(final / "shield") and result.data["nested"] == [str(final)]
+    manifest = json.loads((final / "manifest.json").read_text())
+    assert ".partial-" not in json.dumps(manifest["data"]) + manifest["summary"]
+    assert (final / "weights.bin").read_bytes() == str(tmp_path / ".partial-mps").encode()
+    assert Pipeline(tmp_path, log=lambda m: None).run("mps", run, {}).skipped  # checksums cover the rewrite
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
@@ -103,6 +121,8 @@ def test_report_has_every_table_and_consistent_numbers(study):
                 checked_intervals += 1
     assert checked_fractions >= 4 and checked_intervals >= 6
     assert "up to date" not in proc.stdout  # a fresh run computed every stage
+    for text in [*out.rglob("*.md"), *out.rglob("*.json")]:
+        assert ".partial-" not in text.read_text(), f"{text} mentions a temporary stage folder"
 
 
 def test_rerun_skips_finished_stages(study):

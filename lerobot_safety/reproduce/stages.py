@@ -101,6 +101,8 @@ class Pipeline:
         start = time.perf_counter()
         summary, data = fn(partial)
         wall = time.perf_counter() - start
+        _relocate_text(partial, final)
+        summary, data = _relocated(summary, partial, final), _relocated(data, partial, final)
         files = folder_checksums(partial)
         files_digest = _digest(files)
         (partial / MANIFEST).write_text(json.dumps(
@@ -111,3 +113,27 @@ class Pipeline:
         result = StageResult(name, final, False, wall, summary, {**data, "_key": files_digest})
         self.results[name] = result
         return result
+
+
+_TEXT_SUFFIXES = {".md", ".json", ".txt", ".log", ".csv"}
+
+
+def _relocate_text(partial: Path, final: Path) -> None:
+    """Rewrite mentions of the stage's temporary folder in its text outputs (reports, configs, logs) to
+    the final folder it is about to become, so no file points at a path that will not exist."""
+    old, new = str(partial), str(final)
+    for file in partial.rglob("*"):
+        if file.suffix in _TEXT_SUFFIXES and file.is_file():
+            text = file.read_text(errors="surrogateescape")
+            if old in text:
+                file.write_text(text.replace(old, new), errors="surrogateescape")
+
+
+def _relocated(value: Any, partial: Path, final: Path) -> Any:
+    if isinstance(value, str):
+        return value.replace(str(partial), str(final))
+    if isinstance(value, dict):
+        return {k: _relocated(v, partial, final) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_relocated(v, partial, final) for v in value)
+    return value
