@@ -67,6 +67,9 @@ class ThermalUnicycleParams:
     v_max: float = 1.0
     half_extent: float = 1.0  # valid positions |px|, |py| <= half_extent
     vehicle_radius: float = 0.08  # rendering only
+    # Rendering only: the vehicle is drawn at least this many pixels in radius, so that it stays a
+    # learnable blob at the CPU profiles' 32 px (0.08 world units are 1.3 px there, 5 px at 128 px).
+    min_vehicle_radius_px: float = 2.0
     closed_loop_start_radius: float = 0.2
     closed_loop_heat_range: tuple[float, float] = (0.55, 0.70)
 
@@ -153,7 +156,8 @@ class ThermalUnicycleRenderer:
         self._ir_bg = np.full((image_size, image_size, 3), _IR_BACKGROUND, dtype=np.uint8)
         self._ir_bg[disk] = _IR_DISK
         # Pixel-offset grid of the stamp window around the vehicle centre.
-        self._half = int(np.ceil(params.vehicle_radius * self.px_per_unit)) + 2
+        self._radius_px = max(params.vehicle_radius * self.px_per_unit, params.min_vehicle_radius_px)
+        self._half = int(np.ceil(self._radius_px)) + 2
         off = np.arange(-self._half, self._half + 1)
         self._off_r, self._off_c = np.meshgrid(off, off, indexing="ij")
 
@@ -175,7 +179,7 @@ class ThermalUnicycleRenderer:
         wc = slice(lo_c - (c0 - self._half), hi_c - (c0 - self._half))
         dr = self._off_r[wr, wc] + (r0 - row)
         dc = self._off_c[wr, wc] + (c0 - col)
-        rad = self.params.vehicle_radius * self.px_per_unit
+        rad = self._radius_px
         body = dr * dr + dc * dc <= rad * rad
         nr = dr + np.sin(theta) * 0.6 * rad
         nc = dc - np.cos(theta) * 0.6 * rad
