@@ -96,7 +96,8 @@ def tiny_rssm(**overrides) -> RSSM:
 @pytest.mark.parametrize(
     "variant,overrides",
     [("rgb", {}), ("mm", {}), ("rgb_mm", {}),
-     ("rgb_mm", {"use_state": True, "reconstruction_targets": ["rgb", "ir", "state"]})],
+     ("rgb_mm", {"use_state": True, "reconstruction_targets": ["rgb", "ir", "state"]}),
+     ("mm", {"margin_input": "stoch"})],
 )
 def test_one_training_step_changes_every_parameter(variant, overrides):
     torch.manual_seed(0)
@@ -121,6 +122,20 @@ def test_one_training_step_changes_every_parameter(variant, overrides):
     unchanged = [n for n, p in policy.named_parameters() if torch.equal(p.detach(), before[n])]
     assert not unchanged, f"parameters not updated by one training step: {unchanged}"
     assert any(n.startswith("model.margin_head.") for n in before)
+
+
+def test_stoch_margin_input_reads_only_the_stochastic_state():
+    torch.manual_seed(0)
+    model = tiny_rssm(margin_input="stoch").eval()
+    assert model.margin_head[0].in_features == 8  # stoch, not deter + stoch
+    feat = torch.randn(5, 16 + 8)
+    other = feat.clone()
+    other[:, :16] = torch.randn(5, 16)  # a different deterministic state, same z
+    assert torch.equal(model.margin(feat), model.margin(other))
+    other[:, 16:] += 1.0
+    assert not torch.allclose(model.margin(feat), model.margin(other))
+    with pytest.raises(ValueError, match="margin_input"):
+        tiny_rssm(margin_input="deter")
 
 
 def test_losses_match_independent_formulas():

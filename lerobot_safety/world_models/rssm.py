@@ -15,7 +15,7 @@ The datasets store, in frame ``t``, the observation ``o_t``, the action ``a_t`` 
     posterior       q(z_t | h_t, e_t) = N(mu_q(h_t, e_t), sigma_q(h_t, e_t))
     feature         f_t = concat(h_t, z_t)                             size deter + stoch
     decoders        x^_t^m = Dec_m(f_t)                                m in reconstruction_targets
-    failure margin  l(f_t) = MLP_l(f_t)                                unsafe <=> l(f_t) < 0
+    failure margin  l(f_t) = MLP_l(f_t)  (or MLP_l(z_t): margin_input)   unsafe <=> l(f_t) < 0
 
 with ``sigma = softplus(raw) + min_std`` (output biases initialised so that ``sigma = init_std`` at first: a
 small initial noise lets the margin and decoders see the observation through ``z`` from the start) and the
@@ -81,6 +81,13 @@ STATE_MODALITY = "state"
 """Conventional name of the proprioceptive vector modality (``observation.state``)."""
 
 CNN_NORMS = ("channel", "group")
+# Inputs of the margin head l: "features" = f_t = concat(h_t, z_t), or "stoch" = z_t alone. The current
+# observation enters the latent only through z_t (h_t is computed before o_t is seen), and z_t still
+# depends on the history through the posterior / prior nets that read h_t. Reading z_t alone makes the
+# hinge gradient reach the encoders without competing with 128-512 deterministic dimensions. Measured on
+# the 32 px CPU profile (MM, same data and seed, training batches): balanced margin-sign accuracy 0.87
+# after 300 steps with "stoch", 0.80 with "features" (which plateaus near 0.83 by 700 steps).
+MARGIN_INPUTS = ("features", "stoch")
 """Norm after every (transposed) convolution: ``channel`` = DreamerV3's LayerNorm over the channels of each
 pixel (the default), ``group`` = GroupNorm with one group (LayerNorm over C, H, W of each map; used by the
 shipped configs, see :func:`conv_norm`). Both have a weight and a bias of shape ``[C]``, so a checkpoint
@@ -117,6 +124,9 @@ class RSSMConfig:
     # failure margin head (2 layers: Linear-LN-SiLU-Linear)
     margin_units: int = 512
     margin_delta: float = 1.0
+    # what the margin head reads: "features" = concat(deter, stoch) (DreamerV3 heads), or "stoch" = the
+    # stochastic state alone, where each observation enters the latent. See MARGIN_INPUTS.
+    margin_input: str = "features"
     # loss weights (DreamerV3: dyn 0.5, rep 0.1, free bits 1 nat)
     free_nats: float = 1.0
     kl_dyn_scale: float = 0.5
@@ -158,6 +168,8 @@ class RSSMConfig:
             raise ValueError(f"mlp_layers must be >= 0 and mlp_units >= 1, got {self.mlp_layers}, {self.mlp_units}")
         if self.cnn_norm not in CNN_NORMS:
             raise ValueError(f"cnn_norm must be one of {CNN_NORMS}, got {self.cnn_norm!r}")
+        if self.margin_input not in MARGIN_INPUTS:
+            raise ValueError(f"margin_input must be one of {MARGIN_INPUTS}, got {self.margin_input!r}")
         if not self.cnn_multipliers or min(self.cnn_multipliers) < 1:
             raise ValueError(f"cnn_multipliers must be positive, got {self.cnn_multipliers}")
         if self.min_std <= 0 or self.init_std <= self.min_std or self.free_nats < 0 or self.margin_delta < 0:
@@ -409,8 +421,9 @@ class RSSM(nn.Module):
                                                 cfg.cnn_norm)
             else:
                 self.decoders[m] = VectorDecoder(cfg.feature_dim, cfg.vector_dims[m], cfg.mlp_layers, cfg.mlp_units)
+        margin_in = cfg.feature_dim if cfg.margin_input == "features" else cfg.stoch
         self.margin_head = nn.Sequential(
-            nn.Linear(cfg.feature_dim, cfg.margin_units), nn.LayerNorm(cfg.margin_units), nn.SiLU(),
+            nn.Linear(margin_in, cfg.margin_units), nn.LayerNorm(cfg.margin_units), nn.SiLU(),
             nn.Linear(cfg.margin_units, 1),
         )
 
@@ -450,7 +463,12 @@ class RSSM(nn.Module):
         return torch.cat([state.deter, state.stoch], -1)
 
     def margin(self, features: Tensor) -> Tensor:
-        """Failure margin ``l(f)``, shape ``features.shape[:-1]``; ``l < 0`` means predicted unsafe."""
+        """Failure margin ``l(f)``, shape ``features.shape[:-1]``; ``l < 0`` means predicted unsafe.
+
+        Always takes the full features ``concat(deter, stoch)``; with ``margin_input="stoch"`` the head
+        reads their stochastic part only."""
+        if self.config.margin_input == "stoch":
+            features = features[..., -self.config.stoch :]
         return self.margin_head(features).squeeze(-1)
 
     def _sample(self, sample: bool | None) -> bool:

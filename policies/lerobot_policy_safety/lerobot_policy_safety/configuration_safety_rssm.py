@@ -103,6 +103,8 @@ class SafetyRSSMConfig(PreTrainedConfig):
     min_std: float = 0.1
     init_std: float = 0.2
     margin_units: int = 512
+    # "features" (concat(deter, stoch)) or "stoch" (z alone; the CPU profiles): see rssm.MARGIN_INPUTS
+    margin_input: str = "features"
 
     # ---- loss
     margin_delta: float = 1.0
