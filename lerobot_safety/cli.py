@@ -95,7 +95,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from lerobot_safety.reproduce.thermal_unicycle import ThermalUnicycleStudy
 
-    report = ThermalUnicycleStudy(args.out, profile=args.profile, seed=args.seed, device=args.device).run()
+    report = ThermalUnicycleStudy(args.out, profile=args.profile, seed=args.seed, device=args.device,
+                                  jobs=args.jobs).run()
     print(f"report: {report}")
     return 0
 
@@ -169,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", default="outputs/reproduce/thermal_unicycle")
     rep.add_argument("--seed", type=int, default=0)
     rep.add_argument("--device", default=None, help="default: cuda when available, else cpu")
+    rep.add_argument("--jobs", type=int, default=None,
+                     help="trainings run at once (default: 2 on a CPU with >= 2 cores, 1 on CUDA); results do not "
+                          "depend on it")
     rep.set_defaults(func=_cmd_reproduce)
 
     from lerobot_safety.closed_loop_cli import add_eval_parser

@@ -78,6 +78,54 @@ def test_finished_stage_never_points_at_its_temporary_folder(tmp_path):
     assert Pipeline(tmp_path, log=lambda m: None).run("mps", run, {}).skipped  # checksums cover the rewrite
 
 
+def test_run_all_overlaps_subprocess_stages_but_never_two_local_ones(tmp_path):
+    import threading
+    import time
+
+    from lerobot_safety.reproduce.stages import Stage
+
+    active: dict[str, int] = {"local": 0, "any": 0}
+    peak: dict[str, int] = {"local": 0, "any": 0}
+    order: list[str] = []
+    lock = threading.Lock()
+
+    def stage(name, local, seconds=0.2):
+        def run(tmp):
+            with lock:
+                for k in ("any", "local") if local else ("any",):
+                    active[k] += 1
+                    peak[k] = max(peak[k], active[k])
+                order.append(name)
+            time.sleep(seconds)
+            with lock:
+                for k in ("any", "local") if local else ("any",):
+                    active[k] -= 1
+            return name, {}
+
+        return Stage(name, run, {}, (), local)
+
+    graph = [stage("data", True), stage("train_a", False), stage("train_b", False),
+             stage("eval_a", True), stage("eval_b", True)]
+    graph[1].inputs = ("data",)
+    graph[2].inputs = ("data",)
+    graph[3].inputs = ("train_a",)
+    graph[4].inputs = ("train_b",)
+    results = Pipeline(tmp_path, log=lambda m: None).run_all(graph, jobs=3)
+    assert set(results) == {"data", "train_a", "train_b", "eval_a", "eval_b"}
+    assert order[0] == "data" and set(order[1:3]) == {"train_a", "train_b"}
+    assert peak["any"] == 2 and peak["local"] == 1  # the trainings overlapped; the evaluations did not
+
+    def boom(tmp):
+        raise ValueError("stage failed")
+
+    graph = [Stage("x", boom, {}), Stage("y", _stage([]), {}, ("x",))]
+    with pytest.raises(ValueError, match="stage failed"):
+        Pipeline(tmp_path / "b", log=lambda m: None).run_all(graph, jobs=2)
+    assert not (tmp_path / "b" / "y").exists()  # nothing downstream of a failure runs
+    with pytest.raises(ValueError, match="unknown inputs"):
+        Pipeline(tmp_path / "c", log=lambda m: None).run_all([Stage("z", boom, {}, ("nope",))])
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
@@ -133,7 +181,7 @@ def test_rerun_skips_finished_stages(study):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     skipped = re.findall(r"\[(\w+)\] up to date", proc.stdout)
-    assert set(skipped) >= {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm",
+    assert set(skipped) >= {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm", "nominal",
                             "diagnostics", "closed_loop", "mps"}
     after = json.loads((out / "report.json").read_text())
     assert after["results"] == json.loads(before)["results"]

@@ -6,6 +6,12 @@ and is renamed atomically to ``OUT/<name>``. A rerun skips a stage whose folder 
 match their checksums and whose parameters and inputs are unchanged; anything else (a leftover
 ``.partial-*`` of an interrupted run, a modified file, new parameters) is discarded and recomputed, so a
 rerun never trusts half-written output.
+
+:meth:`Pipeline.run_all` runs a list of :class:`Stage` specs as a dependency graph: stages whose inputs
+are done start as soon as a slot is free, up to ``jobs`` at once. Stages that only wait on a subprocess
+(``lerobot-train``) may overlap; stages that compute in this process (``local=True``: evaluation,
+diagnostics) never overlap each other, so global RNG state and torch threads are theirs alone and the same
+seed gives the same numbers whatever ``jobs`` is.
 """
 
 from __future__ import annotations
@@ -14,7 +20,8 @@ import hashlib
 import json
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +59,17 @@ class StageResult:
     data: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class Stage:
+    """One node of a pipeline graph (see :meth:`Pipeline.run_all`)."""
+
+    name: str
+    fn: Callable[[Path], tuple[str, dict[str, Any]]]
+    params: dict[str, Any]
+    inputs: tuple[str, ...] = ()
+    local: bool = True  # computes in this process (False: mostly waits on a subprocess)
+
+
 class Pipeline:
     """Runs named stages in order into ``out``; see the module docstring for the resume rules."""
 
@@ -60,6 +78,41 @@ class Pipeline:
         self.out.mkdir(parents=True, exist_ok=True)
         self.log = log
         self.results: dict[str, StageResult] = {}
+
+    def run_all(self, stages: Sequence[Stage], jobs: int = 1) -> dict[str, StageResult]:
+        """Run every stage once its inputs are done, up to ``jobs`` at once (local stages one at a time).
+
+        On a failure no new stage starts; running ones finish, then the first error is raised.
+        """
+        names = [s.name for s in stages]
+        unknown = {i for s in stages for i in s.inputs} - set(names) - set(self.results)
+        if unknown or len(set(names)) != len(names):
+            raise ValueError(f"bad pipeline graph: unknown inputs {sorted(unknown)} or duplicate stage names")
+        pending = list(stages)
+        running: dict[Future, Stage] = {}
+        error: BaseException | None = None
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+            while pending or running:
+                if error is None:
+                    for stage in [s for s in pending if all(i in self.results for i in s.inputs)]:
+                        if len(running) >= max(1, jobs):
+                            break
+                        if stage.local and any(r.local for r in running.values()):
+                            continue
+                        pending.remove(stage)
+                        running[pool.submit(self.run, stage.name, stage.fn, stage.params, stage.inputs)] = stage
+                if not running:
+                    if error is None and pending:
+                        raise RuntimeError(f"pipeline stuck: {[s.name for s in pending]} wait on stages that never ran")
+                    break
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in done:
+                    running.pop(future)
+                    if future.exception() is not None and error is None:
+                        error = future.exception()
+        if error is not None:
+            raise error
+        return self.results
 
     def _valid(self, folder: Path, key: str) -> dict | None:
         manifest_file = folder / MANIFEST

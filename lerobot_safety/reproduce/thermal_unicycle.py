@@ -21,6 +21,7 @@ Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stage
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from copy import deepcopy
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_safety.reproduce.stages import Pipeline
+from lerobot_safety.reproduce.stages import Pipeline, Stage
 from lerobot_safety.reproduce.train import lerobot_train
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "thermal_unicycle"
@@ -65,9 +66,9 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {
     "cpu": Profile(
-        name="cpu", image_size=32, episodes=240, heldout_fraction=0.2, wm_profile="cpu", wm_steps=300,
-        hj_steps=1500, closed_loop_episodes=20, episode_length=200, probe_seeds=5, rollout_max_windows=2000,
-        demo_episodes=40, nominal_steps=1500, calibration_alpha=0.12, calibration_episodes=10,
+        name="cpu", image_size=32, episodes=400, heldout_fraction=0.3, wm_profile="cpu", wm_steps=600,
+        hj_steps=1200, closed_loop_episodes=20, episode_length=200, probe_seeds=5, rollout_max_windows=2000,
+        demo_episodes=40, nominal_steps=600, calibration_alpha=0.12, calibration_episodes=10,
         heldout_calibration_episodes=10, shield_eval_episodes=10,
     ),
     "paper": Profile(
@@ -119,7 +120,7 @@ def _with_image_size(config: Path, size: int, out: Path, updates: dict[str, Any]
 
 class ThermalUnicycleStudy:
     def __init__(self, out: str | Path, profile: str = "cpu", seed: int = 0, device: str | None = None,
-                 progress: bool = True):
+                 progress: bool = True, jobs: int | None = None):
         if profile not in PROFILES:
             raise ValueError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
         import torch
@@ -128,6 +129,9 @@ class ThermalUnicycleStudy:
         self.seed = seed
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.progress = progress
+        # Trainings that may run at once: each takes half of a 2-core CPU (train.py's thread default);
+        # on a GPU they would only queue for it.
+        self.jobs = jobs or (min(2, os.cpu_count() or 1) if self.device == "cpu" else 1)
         self.pipeline = Pipeline(out)
         self.out = self.pipeline.out
 
@@ -256,9 +260,20 @@ class ThermalUnicycleStudy:
                          f"violated {r['violation']['successes']}/{r['violation']['n']}"
                          for name, r in rates.items()), {}
 
+    def stage_nominal(self, tmp: Path) -> tuple[str, dict]:
+        """The nominal diffusion policy: goal-directed demonstrations that park on the hot plate."""
+        from lerobot_safety.data.recording import record_dataset
+
+        p = self.profile
+        demos = record_dataset(episodes=p.demo_episodes, root=tmp / "demos", seed=self.seed + 1,
+                               image_size=p.image_size, policy="goal", goal=(0.0, 0.0), progress=self.progress)
+        metrics = self._train(tmp, CONFIGS / f"diffusion_nominal_{'paper' if p.name == 'paper' else 'cpu'}.json",
+                              demos, p.nominal_steps, p.nominal_overrides, desc="diffusion nominal")
+        shutil.rmtree(demos)
+        return f"{p.demo_episodes} demonstrations, trained {p.nominal_steps} steps; last loss {metrics.get('loss')}", {}
+
     def stage_mps(self, tmp: Path) -> tuple[str, dict]:
         from lerobot_safety.closed_loop import evaluate_policy
-        from lerobot_safety.data.recording import record_dataset
         from lerobot_safety.shields.calibrate import calibrate_shield
 
         import lerobot_policy_safety  # noqa: F401
@@ -266,20 +281,12 @@ class ThermalUnicycleStudy:
         from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
 
         p = self.profile
-        demos = record_dataset(episodes=p.demo_episodes, root=tmp / "demos", seed=self.seed + 1,
-                               image_size=p.image_size, policy="goal", goal=(0.0, 0.0), progress=self.progress)
-        nominal_tmp = tmp / "nominal"
-        nominal_tmp.mkdir()
-        self._train(nominal_tmp, CONFIGS / f"diffusion_nominal_{'paper' if p.name == 'paper' else 'cpu'}.json",
-                    demos, p.nominal_steps, p.nominal_overrides, desc="diffusion nominal")
         base = _json(CONFIGS / f"shield_mps_{'paper' if p.name == 'paper' else 'cpu'}.json")
         base.update(device=self.device, fallback="hj")
-        shield = SafetyShieldConfig(**base, nominal_path=str(nominal_tmp / "model"),
+        shield = SafetyShieldConfig(**base, nominal_path=str(self.path("nominal", "model")),
                                     world_model_path=str(self.path("wm_mm", "model")),
                                     hj_path=str(self.path("hj_mm", "model")))
-        SafetyShieldPolicy(shield).save_pretrained(tmp / "shield")
-        shutil.rmtree(nominal_tmp)
-        shutil.rmtree(demos)
+        SafetyShieldPolicy(shield).save_pretrained(tmp / "shield")  # self-contained: copies all three models
         # Long episodes: from the standard start, parking on the plate overheats after at most 167 steps.
         env = self._env_cfg(episode_length=max(p.episode_length, 200))
         try:
@@ -310,19 +317,29 @@ class ThermalUnicycleStudy:
         return "report.md and report.json written", {}
 
     # ------------------------------------------------------------------ run
+    def stages(self) -> list[Stage]:
+        """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
+        wms = tuple(f"wm_{v}" for v in VARIANTS)
+        hjs = tuple(f"hj_{v}" for v in VARIANTS)
+        graph = [Stage("dataset", self.stage_dataset, self._params())]
+        graph += [Stage(f"wm_{v}", self.stage_world_model(v), self._params(variant=v), ("dataset",), local=False)
+                  for v in VARIANTS]
+        graph += [Stage("nominal", self.stage_nominal, self._params(), local=False)]
+        graph += [Stage(f"hj_{v}", self.stage_hj(v), self._params(variant=v), ("dataset", f"wm_{v}"), local=False)
+                  for v in VARIANTS]
+        graph += [Stage("diagnostics", self.stage_diagnostics, self._params(), ("dataset", *wms)),
+                  Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
+                  Stage("mps", self.stage_mps, self._params(), ("nominal", "wm_mm", "hj_mm"))]
+        return graph
+
     def run(self) -> Path:
         start = time.perf_counter()
         pl = self.pipeline
-        pl.run("dataset", self.stage_dataset, self._params())
-        for v in VARIANTS:
-            pl.run(f"wm_{v}", self.stage_world_model(v), self._params(variant=v), inputs=("dataset",))
-        for v in VARIANTS:
-            pl.run(f"hj_{v}", self.stage_hj(v), self._params(variant=v), inputs=("dataset", f"wm_{v}"))
-        wms = tuple(f"wm_{v}" for v in VARIANTS)
-        hjs = tuple(f"hj_{v}" for v in VARIANTS)
-        pl.run("diagnostics", self.stage_diagnostics, self._params(), inputs=("dataset", *wms))
-        pl.run("closed_loop", self.stage_closed_loop, self._params(), inputs=(*wms, *hjs))
-        pl.run("mps", self.stage_mps, self._params(), inputs=("wm_mm", "hj_mm"))
+        if self.jobs > 1:  # this process's evaluations share the machine with a training subprocess
+            import torch
+
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // self.jobs))
+        pl.run_all(self.stages(), jobs=self.jobs)
         pl.run("report", self.stage_report, self._params(time=time.time()), inputs=tuple(pl.results))
         report = self.out / "report.md"
         shutil.copyfile(self.path("report", "report.md"), report)
