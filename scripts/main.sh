@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# The main job on its built-in default. Until the world-model and filter stages land, it records a
-# small Thermal Unicycle safety dataset (RGB + IR + heat + per-frame labels) and prints its summary.
-# Extra arguments are passed to `lerobot-safety record` (e.g. --episodes 200 --seed 3).
+# The main job on its built-in default: the whole Thermal Unicycle study on the `cpu` profile (data, three
+# world models and their HJ filters trained by the stock lerobot-train, diagnostics, closed-loop trials,
+# a calibrated MPS shield around a diffusion policy) with a report in outputs/thermal_unicycle/report.md.
+# Resumable: a rerun skips finished stages. Extra arguments go to `lerobot-safety reproduce thermal_unicycle`
+# (e.g. --seed 3, --profile paper --device cuda, --out DIR).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/bootstrap.sh"
 cd "$ROOT"
-lerobot-safety record --env thermal_unicycle --episodes 40 --image-size 64 --seed 0 \
-  --root outputs/thermal_unicycle/dataset --overwrite "$@"
+export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}" HF_DATASETS_OFFLINE="${HF_DATASETS_OFFLINE:-1}"
+lerobot-safety reproduce thermal_unicycle --profile cpu --seed 0 --out outputs/thermal_unicycle "$@"
