@@ -189,11 +189,11 @@ def test_grouped_window_queries_return_exactly_lerobots_windows(tiny_unicycle_da
                             delta_timestamps=deltas, episodes=episodes)
         picks = [0, 1, len(ds) // 2, len(ds) - 2, len(ds) - 1]
         grouped = [ds[i] for i in picks]
-        decodes = _count_image_decodes(lambda: ds[picks[2]])
+        decodes = _count_image_decodes(lambda ds=ds, i=picks[2]: ds[i])
         window_queries.uninstall()
         try:
             original = [ds[i] for i in picks]
-            original_decodes = _count_image_decodes(lambda: ds[picks[2]])
+            original_decodes = _count_image_decodes(lambda ds=ds, i=picks[2]: ds[i])
         finally:
             window_queries.install()
         for a, b in zip(grouped, original, strict=True):

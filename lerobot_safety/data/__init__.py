@@ -3,6 +3,7 @@
 Importing it installs :mod:`lerobot_safety.data.window_queries` (faster LeRobot window loading).
 """
 
+from lerobot_safety.data import window_queries
 from lerobot_safety.data.schema import (
     ENV_STATE_KEY,
     FAILURE_KEY,
@@ -13,7 +14,6 @@ from lerobot_safety.data.schema import (
 )
 from lerobot_safety.data.splits import load_splits, save_splits, split_episodes
 from lerobot_safety.data.writer import SafetyDatasetWriter
-from lerobot_safety.data import window_queries
 
 window_queries.install()
 

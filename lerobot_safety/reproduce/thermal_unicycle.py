@@ -198,7 +198,11 @@ class ThermalUnicycleStudy:
         return run
 
     def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
-        from lerobot_safety.diagnostics.pipeline import diagnose_observability, diagnose_rollout, load_world_model
+        from lerobot_safety.diagnostics.pipeline import (
+            diagnose_observability,
+            diagnose_rollout,
+            load_world_model,
+        )
 
         p = self.profile
         dataset = self.path("dataset", "dataset")
@@ -222,12 +226,12 @@ class ThermalUnicycleStudy:
     def _filter_shield(self, variant: str, folder: Path) -> Path:
         """Least-restrictive HJ filter around the "stay" nominal, as one self-contained shield folder."""
         import lerobot_policy_safety  # noqa: F401
+        from lerobot.configs import FeatureType, PolicyFeature
+        from lerobot.policies.factory import make_pre_post_processors
         from lerobot_policy_safety.configuration_safety_shield import SafetyShieldConfig
         from lerobot_policy_safety.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
         from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
         from lerobot_policy_safety.modeling_unicycle_demonstrator import UnicycleDemonstratorPolicy
-        from lerobot.configs import FeatureType, PolicyFeature
-        from lerobot.policies.factory import make_pre_post_processors
 
         nominal_dir = folder.parent / f"{folder.name}_nominal"
         if not nominal_dir.exists():
@@ -273,12 +277,12 @@ class ThermalUnicycleStudy:
         return f"{p.demo_episodes} demonstrations, trained {p.nominal_steps} steps; last loss {metrics.get('loss')}", {}
 
     def stage_mps(self, tmp: Path) -> tuple[str, dict]:
-        from lerobot_safety.closed_loop import evaluate_policy
-        from lerobot_safety.shields.calibrate import calibrate_shield
-
         import lerobot_policy_safety  # noqa: F401
         from lerobot_policy_safety.configuration_safety_shield import SafetyShieldConfig
         from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
+
+        from lerobot_safety.closed_loop import evaluate_policy
+        from lerobot_safety.shields.calibrate import calibrate_shield
 
         p = self.profile
         base = _json(CONFIGS / f"shield_mps_{'paper' if p.name == 'paper' else 'cpu'}.json")
