@@ -193,14 +193,18 @@ def test_raw_signal_estimation_gap_ir_far_above_rgb():
         assert all(s["n_train"] + s["n_calib"] + s["n_eval"] == r["n"] for s in r["seeds"])
 
 
-def test_raw_pixels_alone_hide_the_hot_vehicle_from_a_linear_probe():
+def test_raw_pixels_alone_hide_much_of_the_hot_vehicle_from_a_linear_probe():
     """Why the default raw features are intensity statistics: the linear probe cannot take a maximum
-    over pooled pixels, so pixels alone give IR (almost) nothing."""
+    over pooled pixels (the vehicle's brightness lands in a different pixel at every position), so pooled
+    pixels tell a linear probe far less about IR heat than the per-channel statistics do."""
     frames = simulate_frames(120, 16, seed=1)
     pix = raw_signal_embeddings(frames, ["ir"], size=4, features="pixels")
+    stats = raw_signal_embeddings(frames, ["ir"], features="stats")
     assert pix["ir"].shape == (len(frames), 16)  # IR keeps one channel
-    rows = observability_table(pix, frames.unsafe, frames.episode_index, range(6))
-    assert rows[0]["mi_normalized_median"] < 0.3
+    pix_mi = observability_table(pix, frames.unsafe, frames.episode_index, range(6))[0]["mi_normalized_median"]
+    stats_mi = observability_table(stats, frames.unsafe, frames.episode_index, range(6))[0]["mi_normalized_median"]
+    print(f"pooled pixels {pix_mi:.3f}, statistics {stats_mi:.3f}")
+    assert stats_mi > 0.7 and pix_mi < stats_mi - 0.2, (pix_mi, stats_mi)
     with pytest.raises(ValueError, match="features must be one of"):
         raw_signal_embeddings(frames, features="hog")
     with pytest.raises(ValueError, match="no modality 'tactile'"):

@@ -158,6 +158,8 @@ def test_report_has_every_table_and_consistent_numbers(study):
     numbers = json.loads((out / "report.json").read_text())
     assert set(numbers["results"]) == {"dataset", "diagnostics", "closed_loop", "mps"}
     assert numbers["total_wall_time_s"] == pytest.approx(sum(numbers["wall_time_s"].values()))
+    assert 0 < numbers["elapsed_wall_time_s"] <= numbers["total_wall_time_s"] + 5  # stages overlap
+    assert "**elapsed**" in report
     checked_fractions = checked_intervals = 0
     for path, value in _walk(numbers["results"]):
         if isinstance(value, dict) and {"ts", "fs", "fu", "tu"} <= set(value) and value.get("n"):

@@ -54,7 +54,9 @@ def _collect_json(study: Path) -> dict[str, Any]:
     return numbers
 
 
-def write_report(study: Path, out: Path, timings: dict[str, float], profile: str) -> None:
+def write_report(study: Path, out: Path, timings: dict[str, float], profile: str,
+                 elapsed_s: float | None = None) -> None:
+    """``elapsed_s``: wall-clock time of this invocation (stages overlap, so it is less than their sum)."""
     md = [f"# Thermal Unicycle study (profile `{profile}`)", "",
           "Every number below was measured by this run; the method's expected findings are quoted in italics.", ""]
     for title, rel, expectation in SECTIONS:
@@ -71,8 +73,13 @@ def write_report(study: Path, out: Path, timings: dict[str, float], profile: str
     total = sum(timings.values())
     md += ["## Wall time per stage", "", "| stage | wall time |", "|---|---|"]
     md += [f"| {name} | {seconds:.0f} s |" for name, seconds in timings.items()]
-    md += [f"| **total** | **{total:.0f} s ({total / 60:.1f} min)** |", ""]
+    md += [f"| **sum of stages** | **{total:.0f} s ({total / 60:.1f} min)** |"]
+    if elapsed_s is not None:
+        md += [f"| **elapsed** (trainings ran side by side; skipped stages cost nothing) | **{elapsed_s:.0f} s "
+               f"({elapsed_s / 60:.1f} min)** |"]
+    md += [""]
     (out / "report.md").write_text("\n".join(md))
     (out / "report.json").write_text(json.dumps(
-        {"profile": profile, "wall_time_s": timings, "total_wall_time_s": total, "results": _collect_json(study)},
+        {"profile": profile, "wall_time_s": timings, "total_wall_time_s": total, "elapsed_wall_time_s": elapsed_s,
+         "results": _collect_json(study)},
         indent=2, default=str))

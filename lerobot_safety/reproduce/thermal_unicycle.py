@@ -317,7 +317,7 @@ class ThermalUnicycleStudy:
         from lerobot_safety.reproduce.report import write_report
 
         timings = {name: r.wall_s for name, r in self.pipeline.results.items()}
-        write_report(self.out, tmp, timings, self.profile.name)
+        write_report(self.out, tmp, timings, self.profile.name, elapsed_s=time.perf_counter() - self._start)
         return "report.md and report.json written", {}
 
     # ------------------------------------------------------------------ run
@@ -337,7 +337,7 @@ class ThermalUnicycleStudy:
         return graph
 
     def run(self) -> Path:
-        start = time.perf_counter()
+        start = self._start = time.perf_counter()
         pl = self.pipeline
         if self.jobs > 1:  # this process's evaluations share the machine with a training subprocess
             import torch
