@@ -144,11 +144,11 @@ def test_closed_loop_start_distribution_and_staying_inside_fails():
 
 
 def test_vehicle_stays_a_visible_blob_at_small_image_sizes():
-    """The IR body is a disk of radius max(0.08 world units, 2 px): pi r^2 pixels, within rasterisation."""
+    """The IR body is a disk of radius max(0.08 world units, 3 px): pi r^2 pixels, within rasterisation."""
     from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleRenderer, ir_intensity
 
     state = np.array([0.7, -0.6, 0.3, 0.0, 0.5])  # outside the hot disk, away from the border
-    for size, radius_px in ((32, 2.0), (64, 2.56), (128, 5.12)):
+    for size, radius_px in ((32, 3.0), (64, 3.0), (128, 5.12)):
         _, ir = ThermalUnicycleRenderer(size).render(state, burnt=False)
         body = int((ir[..., 0] == ir_intensity(0.5)).sum())
         assert abs(body - np.pi * radius_px**2) <= np.pi * radius_px, (size, body)
