@@ -32,3 +32,28 @@ def tiny_unicycle_dataset(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("datasets") / "thermal_unicycle_tiny"
     return record_dataset(episodes=8, root=root, seed=7, image_size=16, progress=False)
+
+
+def cli_env() -> dict[str, str]:
+    """Environment for stock LeRobot CLI subprocesses: offline, one torch thread, plugins importable."""
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
+               OMP_NUM_THREADS="1", TOKENIZERS_PARALLELISM="false")
+    # the plugin packages must be importable by lerobot-train even before an editable install
+    extra = [str(REPO_ROOT), str(REPO_ROOT / "policies" / "lerobot_policy_safety"),
+             str(REPO_ROOT / "policies" / "lerobot_env_safety")]
+    env["PYTHONPATH"] = os.pathsep.join(extra + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+UNICYCLE_32_EPISODES, UNICYCLE_32_SEED = 150, 3
+
+
+@pytest.fixture(scope="session")
+def unicycle_32_dataset(tmp_path_factory) -> Path:
+    """Thermal Unicycle, 150 episodes of lossless 32x32 PNG frames (video codecs blur the small vehicle and
+    its IR brightness, i.e. the very heat cue the world models must learn); shared by the training tests."""
+    from lerobot_safety.data.recording import record_dataset
+
+    root = tmp_path_factory.mktemp("rssm_data") / "thermal_unicycle_32"
+    return record_dataset(episodes=UNICYCLE_32_EPISODES, root=root, seed=UNICYCLE_32_SEED, image_size=32,
+                          progress=False)

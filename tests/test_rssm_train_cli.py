@@ -9,7 +9,6 @@ loss's class means need many trajectories per batch to give a useful signal earl
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 from pathlib import Path
@@ -17,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import REPO_ROOT, cli
+from conftest import REPO_ROOT, UNICYCLE_32_EPISODES, cli, cli_env
 
 pytestmark = pytest.mark.slow
 
-EPISODES, IMAGE_SIZE, SEED = 150, 32, 3
+EPISODES = UNICYCLE_32_EPISODES
 STEPS, RESUME_STEPS, SAVE_FREQ = 120, 124, 20
 CONFIG = REPO_ROOT / "configs" / "thermal_unicycle" / "rssm_mm_cpu.json"
 TINY = [
@@ -33,18 +32,8 @@ TINY = [
 ]
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
-               OMP_NUM_THREADS="1", TOKENIZERS_PARALLELISM="false")
-    # the plugin packages must be importable by lerobot-train even before an editable install
-    extra = [str(REPO_ROOT), str(REPO_ROOT / "policies" / "lerobot_policy_safety"),
-             str(REPO_ROOT / "policies" / "lerobot_env_safety")]
-    env["PYTHONPATH"] = os.pathsep.join(extra + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    return env
-
-
 def _train(*args: str, timeout: int = 400) -> str:
-    proc = subprocess.run([cli("lerobot-train"), *args], env=_env(), capture_output=True, text=True, timeout=timeout,
+    proc = subprocess.run([cli("lerobot-train"), *args], env=cli_env(), capture_output=True, text=True, timeout=timeout,
                           check=False,
                           cwd=REPO_ROOT)
     out = proc.stdout + proc.stderr
@@ -57,21 +46,11 @@ def _logged(out: str, key: str) -> list[float]:
     return [float(v) for v in re.findall(rf"\b{re.escape(key)}:(-?[0-9.]+)", out.replace("\r", "\n"))]
 
 
-@pytest.fixture(scope="session")
-def rssm_dataset(tmp_path_factory) -> Path:
-    """Thermal Unicycle, 150 episodes of lossless 32x32 PNG frames (video codecs blur the 4-pixel vehicle
-    and its IR brightness, i.e. the very heat cue the model must learn)."""
-    from lerobot_safety.data.recording import record_dataset
-
-    root = tmp_path_factory.mktemp("rssm_data") / "thermal_unicycle_32"
-    return record_dataset(episodes=EPISODES, root=root, seed=SEED, image_size=IMAGE_SIZE, progress=False)
-
-
 @pytest.fixture(scope="module")
-def trained(rssm_dataset, tmp_path_factory) -> tuple[Path, str]:
+def trained(unicycle_32_dataset, tmp_path_factory) -> tuple[Path, str]:
     out_dir = tmp_path_factory.mktemp("rssm_run") / "run"
-    log = _train(f"--config_path={CONFIG}", f"--dataset.root={rssm_dataset}",
-                 f"--dataset.repo_id=local/{rssm_dataset.name}", f"--output_dir={out_dir}", f"--steps={STEPS}", *TINY)
+    log = _train(f"--config_path={CONFIG}", f"--dataset.root={unicycle_32_dataset}",
+                 f"--dataset.repo_id=local/{unicycle_32_dataset.name}", f"--output_dir={out_dir}", f"--steps={STEPS}", *TINY)
     return out_dir, log
 
 
@@ -120,7 +99,7 @@ def evaluate(model_dir: Path, data: dict[str, torch.Tensor], episode: torch.Tens
             "n_unsafe": int(unsafe.sum()), "n": int(unsafe.numel())}
 
 
-def test_stock_lerobot_train_learns_the_world_model_and_margin(trained, rssm_dataset):
+def test_stock_lerobot_train_learns_the_world_model_and_margin(trained, unicycle_32_dataset):
     out_dir, log = trained
     final = _checkpoint(out_dir, STEPS)
     config = json.loads((final / "config.json").read_text())
@@ -138,7 +117,7 @@ def test_stock_lerobot_train_learns_the_world_model_and_margin(trained, rssm_dat
     assert val_loss[-1] < 0.5 * val_loss[0], f"validation loss did not decrease: {val_loss}"
 
     # independent evaluation of the checkpoints on the validation episodes
-    data, episode = load_episodes(rssm_dataset, config["val_episodes"])
+    data, episode = load_episodes(unicycle_32_dataset, config["val_episodes"])
     early = evaluate(_checkpoint(out_dir, SAVE_FREQ), data, episode)
     late = evaluate(final, data, episode)
     print(f"\nvalidation after {SAVE_FREQ} steps: {early}\nvalidation after {STEPS} steps: {late}")
@@ -150,7 +129,7 @@ def test_stock_lerobot_train_learns_the_world_model_and_margin(trained, rssm_dat
     assert late["tpr"] > 0.3 and late["tnr"] > 0.3, late
 
 
-def test_resume_continues_with_the_same_split_and_batches(trained, rssm_dataset):
+def test_resume_continues_with_the_same_split_and_batches(trained, unicycle_32_dataset):
     out_dir, _ = trained
     saved = json.loads((_checkpoint(out_dir, STEPS) / "config.json").read_text())
     log = _train(f"--config_path={_checkpoint(out_dir, STEPS) / 'train_config.json'}", "--resume=true",
