@@ -6,6 +6,10 @@ env processors), and records per step what LeRobot's rollout does not keep: the 
 ``safety_status()`` (heat, unsafe, violated, escaped, ...) and, for shields, the policy's decision
 (``last_decision``: intervened, reason, ``max_p_fail`` / ``Q``). The env must provide
 ``rollout_history()`` (see :meth:`ThermalUnicycleGymEnv.rollout_history`).
+
+Reproducible: each batch of episodes runs inside LeRobot's ``seeded_context(first seed of the batch)``, so a
+stochastic policy (the diffusion nominal's sampling noise) draws the same numbers whatever ran before in the
+process, and the caller's random state is restored afterwards.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.random_utils import seeded_context
 from tqdm.auto import tqdm
 
 
@@ -92,7 +97,7 @@ def closed_loop_episodes(
         decisions: list[dict | None] = []
         seeds = list(range(start_seed + len(records), start_seed + len(records) + n))
         try:
-            with torch.no_grad():
+            with torch.no_grad(), seeded_context(seeds[0]):
                 data = rollout(
                     envs, policy, env_pre, env_post, pre, post, seeds=seeds,
                     predicted_latents_callback=lambda p: decisions.append(getattr(p, "last_decision", None)),
