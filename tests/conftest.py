@@ -35,9 +35,12 @@ def tiny_unicycle_dataset(tmp_path_factory) -> Path:
 
 
 def cli_env() -> dict[str, str]:
-    """Environment for stock LeRobot CLI subprocesses: offline, one torch thread, plugins importable."""
+    """Environment for stock LeRobot CLI subprocesses: offline, one torch thread, plugins importable.
+
+    One thread per subprocess: on a small shared CPU torch's default threads oversubscribe it (10-30x slower).
+    """
     env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
-               OMP_NUM_THREADS="1", TOKENIZERS_PARALLELISM="false")
+               OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TOKENIZERS_PARALLELISM="false")
     # the plugin packages must be importable by lerobot-train even before an editable install
     extra = [str(REPO_ROOT), str(REPO_ROOT / "policies" / "lerobot_policy_safety"),
              str(REPO_ROOT / "policies" / "lerobot_env_safety")]

@@ -3,7 +3,6 @@
 
 import json
 import math
-import os
 import re
 import shutil
 import subprocess
@@ -16,7 +15,7 @@ from lerobot.envs.utils import preprocess_observation
 from safetensors.torch import load_file, save_file
 
 import lerobot_policy_safety  # noqa: F401
-from conftest import cli
+from conftest import cli, cli_env
 from factories import save_with_processors, tiny_rssm_config
 from lerobot_policy_safety.configuration_hj_filter import HJFilterConfig
 from lerobot_policy_safety.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
@@ -27,8 +26,6 @@ IMG = 16
 TINY = {"critic_hidden_dims": [32, 32], "actor_hidden_dims": [32, 32], "gamma": 0.95, "margin_lambda": 1.0,
         "horizon": 4, "rollouts_per_segment": 4, "hj_batch_size": 64, "replay_capacity": 2000, "hj_seed": 3}
 STEPS = 4
-# one thread per subprocess: on a small shared CPU torch's default threads oversubscribe it (10-30x slower)
-SUB_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +47,7 @@ def trained(tiny_unicycle_dataset, tmp_path_factory):
     proc = subprocess.run(
         [cli("lerobot-train"), f"--config_path={root / 'hj_tiny.json'}", f"--policy.world_model_path={wm}",
          f"--dataset.root={tiny_unicycle_dataset}", f"--output_dir={out}"],
-        capture_output=True, text=True, timeout=600, cwd=root, env=SUB_ENV,
+        capture_output=True, text=True, timeout=600, cwd=root, env=cli_env(),
     )
     folder = out / "checkpoints" / "last" / "pretrained_model"
     return {"wm": wm, "root": root, "proc": proc, "folder": folder, "dataset": tiny_unicycle_dataset}
@@ -230,7 +227,7 @@ def test_lerobot_safety_eval_report_is_consistent(trained, tmp_path):
         [*_eval_cmd(), f"--policy.path={trained['folder']}", "--env.type=thermal_unicycle",
          f"--env.image_size={IMG}", "--env.episode_length=10", "--episodes", "3", "--batch-size", "2",
          "--seed", "5", "--out", str(out), "--no-progress"],
-        capture_output=True, text=True, timeout=600, cwd=tmp_path, env=SUB_ENV,
+        capture_output=True, text=True, timeout=600, cwd=tmp_path, env=cli_env(),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
@@ -273,7 +270,7 @@ def _lerobot_eval(folder, out, cwd):
     return subprocess.run(
         [cli("lerobot-eval"), f"--policy.path={folder}", "--env.type=thermal_unicycle", f"--env.image_size={IMG}",
          "--env.episode_length=10", "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={out}"],
-        capture_output=True, text=True, timeout=600, cwd=cwd, env=SUB_ENV,
+        capture_output=True, text=True, timeout=600, cwd=cwd, env=cli_env(),
     )
 
 
