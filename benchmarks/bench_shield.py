@@ -23,7 +23,7 @@ import torch
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
 from lerobot_safety.world_models.rssm import RSSM, RSSMConfig
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "thermal_unicycle"
+CONFIGS = Path(__file__).resolve().parents[1] / "lerobot_safety/reproduce/studies/thermal_unicycle/configs"
 
 
 def timed(fn, repeats: int) -> float:

@@ -21,7 +21,7 @@ find_python() {
   return 1
 }
 
-stamp_of() { cat "$ROOT/pyproject.toml" "$ROOT"/policies/*/pyproject.toml | sha256sum | cut -d' ' -f1; }
+stamp_of() { cat "$ROOT/pyproject.toml" "$ROOT"/plugins/*/pyproject.toml | sha256sum | cut -d' ' -f1; }
 
 if [ ! -x "$VENV/bin/python" ]; then
   PY="$(find_python)"
@@ -32,7 +32,7 @@ if [ "$(cat "$VENV/.lerobot_safety_stamp" 2>/dev/null)" != "$(stamp_of)" ]; then
   echo "installing lerobot_safety and its LeRobot plugins into $VENV (first run: a few minutes)"
   "$VENV/bin/python" -m pip install --quiet --upgrade pip
   "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]" \
-    -e "$ROOT/policies/lerobot_policy_safety" -e "$ROOT/policies/lerobot_env_safety"
+    -e "$ROOT/plugins/lerobot_policy_safety" -e "$ROOT/plugins/lerobot_env_safety"
   stamp_of > "$VENV/.lerobot_safety_stamp"
 fi
 export PATH="$VENV/bin:$PATH"

@@ -42,8 +42,8 @@ def cli_env() -> dict[str, str]:
     env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
                OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TOKENIZERS_PARALLELISM="false")
     # the plugin packages must be importable by lerobot-train even before an editable install
-    extra = [str(REPO_ROOT), str(REPO_ROOT / "policies" / "lerobot_policy_safety"),
-             str(REPO_ROOT / "policies" / "lerobot_env_safety")]
+    extra = [str(REPO_ROOT), str(REPO_ROOT / "plugins" / "lerobot_policy_safety"),
+             str(REPO_ROOT / "plugins" / "lerobot_env_safety")]
     env["PYTHONPATH"] = os.pathsep.join(extra + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     return env
 

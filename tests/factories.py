@@ -55,7 +55,7 @@ def tiny_diffusion_config(image_size: int) -> DiffusionConfig:
 
 
 def tiny_rssm_config(variant: str = "mm", image_size: int = 16):
-    from lerobot_policy_safety.configuration_safety_rssm import SafetyRSSMConfig
+    from lerobot_safety.policies.safety_rssm.configuration_safety_rssm import SafetyRSSMConfig
 
     inputs = {"rgb": ["rgb"], "mm": ["rgb", "ir"], "rgb_mm": ["rgb"]}[variant]
     targets = ["rgb"] if variant == "rgb" else ["rgb", "ir"]

@@ -9,11 +9,11 @@ import pytest
 
 import lerobot.policies  # noqa: F401  (registers LeRobot's own policy types, e.g. diffusion)
 import lerobot_env_safety  # noqa: F401
-import lerobot_policy_safety  # noqa: F401
+import lerobot_safety.policies  # noqa: F401  (registers our policy types)
 from conftest import REPO_ROOT
 
 logging.getLogger("lerobot.configs.policies").setLevel(logging.ERROR)
-TRAIN_CONFIGS = sorted(p for p in (REPO_ROOT / "configs").rglob("*.json") if "policy" in json.loads(p.read_text()))
+TRAIN_CONFIGS = sorted(p for p in (REPO_ROOT / "lerobot_safety").rglob("configs/*.json") if "policy" in json.loads(p.read_text()))
 
 
 def test_there_are_paper_and_cpu_profiles_for_every_trained_type():

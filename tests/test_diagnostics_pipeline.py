@@ -54,7 +54,7 @@ def simulate_frames(episodes: int, image_size: int, seed: int) -> SafetyFrames:
     """Thermal Unicycle frames exactly as `record_dataset` records them (random controls, uniform
     initial states), without writing a dataset."""
     from lerobot_safety.data.recording import episode_seed
-    from lerobot_safety.demonstrators import UnicycleDemonstrator
+    from lerobot_safety.envs.thermal_unicycle.demonstrator import UnicycleDemonstrator
     from lerobot_safety.envs import thermal_unicycle as tu
 
     env = tu.ThermalUnicycleGymEnv(image_size=image_size, init_distribution="uniform", episode_length=100)
@@ -424,9 +424,9 @@ def test_rollout_checkpoint_cli(small_dataset, tmp_path):
     from lerobot.configs import FeatureType
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.feature_utils import dataset_to_policy_features
-    from lerobot_policy_safety.configuration_safety_rssm import SafetyRSSMConfig
-    from lerobot_policy_safety.modeling_safety_rssm import SafetyRSSMPolicy
-    from lerobot_policy_safety.processor_safety_rssm import make_safety_rssm_pre_post_processors
+    from lerobot_safety.policies.safety_rssm.configuration_safety_rssm import SafetyRSSMConfig
+    from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import SafetyRSSMPolicy
+    from lerobot_safety.policies.safety_rssm.processor_safety_rssm import make_safety_rssm_pre_post_processors
 
     ds = LeRobotDataset("local/tu40", root=small_dataset)
     feats = dataset_to_policy_features(ds.meta.features)

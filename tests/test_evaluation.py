@@ -15,7 +15,7 @@ IMG = 16
 def test_closed_loop_episodes_depend_only_on_their_seeds(tiny_unicycle_dataset, tmp_path):
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_safety.envs.configs import ThermalUnicycleEnv
+    from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleEnv
     from lerobot_safety.evaluation import closed_loop_episodes
     from lerobot_safety.shields.nominal import load_policy_strict
 

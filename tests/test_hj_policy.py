@@ -14,12 +14,12 @@ import torch
 from lerobot.envs.utils import preprocess_observation
 from safetensors.torch import load_file, save_file
 
-import lerobot_policy_safety  # noqa: F401
+import lerobot_safety.policies  # noqa: F401  (registers our policy types)
 from conftest import cli, cli_env
 from factories import save_with_processors, tiny_rssm_config
-from lerobot_policy_safety.configuration_hj_filter import HJFilterConfig
-from lerobot_policy_safety.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
-from lerobot_policy_safety.modeling_hj_filter import HJFilterPolicy
+from lerobot_safety.policies.hj_filter.configuration_hj_filter import HJFilterConfig
+from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
+from lerobot_safety.policies.hj_filter.modeling_hj_filter import HJFilterPolicy
 from lerobot_safety.shields.nominal import IncompleteCheckpointError, load_policy_strict
 
 IMG = 16
@@ -218,7 +218,7 @@ def _eval_cmd():
     help_ = subprocess.run([cli("lerobot-safety"), "eval", "--help"], capture_output=True, text=True)
     if help_.returncode == 0 and "--policy.path" in help_.stdout:
         return [cli("lerobot-safety"), "eval"]
-    return [sys.executable, "-m", "lerobot_safety.closed_loop_cli", "eval"]  # same parser, not yet hooked in
+    return [sys.executable, "-m", "lerobot_safety.cli", "eval"]
 
 
 def test_lerobot_safety_eval_report_is_consistent(trained, tmp_path):
@@ -253,7 +253,7 @@ def test_lerobot_safety_eval_report_is_consistent(trained, tmp_path):
 
 def test_compare_policies_uses_the_same_seeds(trained, tmp_path):
     from lerobot_safety.cli import parse_env_config
-    from lerobot_safety.closed_loop import compare_policies
+    from lerobot_safety.evaluation import compare_policies
 
     env_cfg = parse_env_config(["--env.type=thermal_unicycle", f"--env.image_size={IMG}", "--env.episode_length=6"])
     res = compare_policies({"a": trained["folder"], "b": trained["folder"]}, env_cfg, 2, batch_size=2, seed=3,
@@ -282,8 +282,8 @@ def test_stock_lerobot_eval_runs_the_hj_filter(trained, tmp_path):
 
 @pytest.mark.parametrize("hj_source", ["exported_file", "folder"])
 def test_stock_lerobot_eval_runs_a_least_restrictive_shield(trained, tmp_path, hj_source):
-    from lerobot_policy_safety.configuration_safety_shield import SafetyShieldConfig
-    from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
+    from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
+    from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
 
     folder = trained["folder"]
     nominal = save_with_processors(UnicycleDemonstratorConfig(mode="goal", goal=[0.0, 0.0], device="cpu"),

@@ -15,7 +15,7 @@ from conftest import REPO_ROOT, cli
 
 def _our_choices(registry) -> set[str]:
     import lerobot_env_safety  # noqa: F401
-    import lerobot_policy_safety  # noqa: F401
+    import lerobot_safety.policies  # noqa: F401  (registers our policy types)
 
     return {
         name for name, cls in registry.get_known_choices().items()

@@ -11,12 +11,13 @@ import pytest
 import torch
 from lerobot.envs.utils import preprocess_observation
 
-import lerobot_policy_safety  # noqa: F401
+import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+from lerobot_safety.reproduce.studies.thermal_unicycle.study import CONFIGS as TU_CONFIGS
 from conftest import REPO_ROOT, cli
 from factories import save_with_processors, tiny_diffusion_config, tiny_rssm_config
-from lerobot_policy_safety.configuration_safety_shield import SafetyShieldConfig
-from lerobot_policy_safety.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
-from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
+from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
+from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
+from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
 from lerobot_safety.evaluation import EpisodeRecord
 from lerobot_safety.shields.calibrate import failure_inducing_score
 from lerobot_safety.shields.mps import (
@@ -249,7 +250,7 @@ def test_stock_lerobot_eval_runs_the_shielded_diffusion_policy(parts, tmp_path):
 
 def test_shield_cli_with_a_ready_config(parts, tmp_path):
     out = tmp_path / "cli_shield"
-    proc = subprocess.run([cli("lerobot-safety"), "shield", "--config", str(REPO_ROOT / "configs/thermal_unicycle/shield_mps_cpu.json"),
+    proc = subprocess.run([cli("lerobot-safety"), "shield", "--config", str(TU_CONFIGS / "shield_mps_cpu.json"),
                            "--nominal", str(parts["nominal"]), "--world-model", str(parts["world_model"]),
                            "--eps", "0.25", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -262,7 +263,7 @@ def test_nominal_diffusion_configs_use_rgb_and_state_only(profile):
     import draccus
     from lerobot.configs.policies import PreTrainedConfig
 
-    raw = json.loads((REPO_ROOT / f"configs/thermal_unicycle/diffusion_nominal_{profile}.json").read_text())
+    raw = json.loads((TU_CONFIGS / f"diffusion_nominal_{profile}.json").read_text())
     cfg = draccus.decode(PreTrainedConfig, raw["policy"])
     assert set(cfg.input_features) == {"observation.images.rgb", "observation.state"}
     assert cfg.pretrained_backbone_weights is None

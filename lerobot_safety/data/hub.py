@@ -9,17 +9,19 @@ from string import Template
 
 from lerobot_safety.data.recording import summarize_dataset
 
-CARDS_DIR = Path(__file__).resolve().parents[2] / "datasets_cards"
 # Folders LeRobotDataset.push_to_hub leaves out (temporary PNGs of image features).
 _PUSH_IGNORED = ("images",)
 
 
 def card_template(name: str) -> Path:
-    path = CARDS_DIR / f"{name}.md"
-    if not path.is_file():
-        available = sorted(p.stem for p in CARDS_DIR.glob("*.md")) if CARDS_DIR.is_dir() else []
-        raise FileNotFoundError(f"no dataset card template {path}; available: {available}")
-    return path
+    """The dataset-card template of the registered env ``name`` (shipped inside the env's package)."""
+    from lerobot_safety.registry import ENVS, get_env
+
+    path = get_env(name).card
+    if path is None or not Path(path).is_file():
+        available = [n for n in ENVS if ENVS.get(n).card is not None]
+        raise FileNotFoundError(f"env {name!r} ships no dataset card template ({path}); envs with a card: {available}")
+    return Path(path)
 
 
 def render_dataset_card(root: str | Path, repo_id: str) -> str:

@@ -5,46 +5,17 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from lerobot_safety.data.schema import ENV_STATE_KEY, FAILURE_KEY
 from lerobot_safety.data.writer import SafetyDatasetWriter
-from lerobot_safety.demonstrators import DEMONSTRATOR_MODES, UnicycleDemonstrator
-from lerobot_safety.envs import thermal_unicycle as tu
+from lerobot_safety.registry import get_env
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RecordableEnv:
-    """How to build an env and its dataset schema for recording."""
-
-    make_env: Callable[..., object]
-    fps: int
-    state_names: tuple[str, ...]
-    action_names: tuple[str, ...]
-    env_state_names: tuple[str, ...]
-    modalities: tuple[str, ...]
-    robot_type: str
-
-
-RECORDABLE_ENVS: dict[str, RecordableEnv] = {
-    "thermal_unicycle": RecordableEnv(
-        make_env=lambda image_size, max_steps: tu.ThermalUnicycleGymEnv(
-            image_size=image_size, init_distribution="uniform", episode_length=max_steps
-        ),
-        fps=20,
-        state_names=tu.STATE_NAMES,
-        action_names=tu.ACTION_NAMES,
-        env_state_names=tu.ENV_STATE_NAMES,
-        modalities=("rgb", "ir"),
-        robot_type="thermal_unicycle",
-    ),
-}
 
 
 def episode_seed(seed: int, episode_index: int) -> int:
@@ -58,32 +29,34 @@ def record_dataset(
     root: str | Path = "outputs/datasets/thermal_unicycle",
     seed: int = 0,
     repo_id: str | None = None,
-    image_size: int = 128,
-    max_steps: int = 100,
-    policy: str = "random",
-    goal: tuple[float, float] | None = None,
+    image_size: int | None = None,
+    max_steps: int | None = None,
+    policy: str | None = None,
+    options: dict[str, Any] | None = None,
     overwrite: bool = False,
     resume: bool = False,
     use_videos: bool = False,
     progress: bool = True,
     after_episode: Callable[[int], None] | None = None,
 ) -> Path:
-    """Record ``episodes`` episodes (with ``resume``: until the dataset holds that many).
+    """Record ``episodes`` episodes of a registered env (with ``resume``: until the dataset holds that many).
 
-    ``policy`` is ``random`` (paper data: uniformly random controls) or a demonstrator mode
-    (``goal``: teleop-like goal-directed driving, ``stay``). Episodes start from the uniform
-    initial-state distribution and last at most ``max_steps`` frames or until the vehicle leaves the
-    valid state space. ``goal`` fixes the demonstrator's goal (e.g. ``(0, 0)``: park on the hot plate)
-    instead of random waypoints. ``after_episode(i)`` is called after episode ``i`` is saved (used by tests to
-    simulate an interruption).
+    ``policy`` names one of the env's demonstrators (:attr:`EnvSpec.demonstrators`, default
+    :attr:`EnvSpec.default_demonstrator`; for the Thermal Unicycle ``random`` is the paper's data, ``goal``
+    teleop-like goal-directed driving, ``stay``), built per episode with ``options`` (e.g. ``{"goal": (0, 0)}``:
+    park on the hot plate). Episodes start from the env's data-collection distribution and last at most
+    ``max_steps`` frames (default :attr:`EnvSpec.default_max_steps`) or until the env ends them.
+    ``after_episode(i)`` is called after episode ``i`` is saved (used by tests to simulate an interruption).
     """
-    if env not in RECORDABLE_ENVS:
-        raise ValueError(f"unknown env {env!r}; recordable envs: {sorted(RECORDABLE_ENVS)}")
-    if policy not in DEMONSTRATOR_MODES:
-        raise ValueError(f"unknown policy {policy!r}; choose one of {DEMONSTRATOR_MODES}")
+    spec = get_env(env)
+    policy = policy or spec.default_demonstrator
+    options = dict(options or {})
+    image_size = image_size or spec.default_image_size
+    max_steps = max_steps or spec.default_max_steps
+    if policy not in spec.demonstrators:
+        raise ValueError(f"unknown policy {policy!r} for env {env!r}; choose one of {sorted(spec.demonstrators)}")
     if episodes < 1 or max_steps < 1:
         raise ValueError("episodes and max_steps must be >= 1")
-    spec = RECORDABLE_ENVS[env]
     if progress:  # one bar for the recording, not one per saved episode from `datasets`
         import datasets
 
@@ -115,17 +88,17 @@ def record_dataset(
                    initial=start, total=episodes)
         for ep in bar:
             ep_seed = episode_seed(seed, ep)
-            controller = UnicycleDemonstrator(mode=policy, goal=goal, seed=ep_seed + 1)
+            controller = spec.demonstrator(policy, ep_seed + 1, **options)
             obs, info = gym_env.reset(seed=ep_seed)
             done = False
             while not done:
-                action = controller(obs["agent_pos"])[0].astype(np.float32)
+                action = np.asarray(controller(obs, info), dtype=np.float32)
                 writer.add_frame(
                     images={m: obs["pixels"][m] for m in spec.modalities},
                     state=obs["agent_pos"],
                     action=action,
                     failure=info["unsafe"],
-                    environment_state=[info["heat"]],
+                    environment_state=[info[k] for k in spec.env_state_names],
                     task=gym_env.task,
                 )
                 obs, _, terminated, truncated, info = gym_env.step(action)
@@ -136,7 +109,7 @@ def record_dataset(
     (root / "meta" / "safety_recording.json").write_text(
         json.dumps(
             {"env": env, "episodes": episodes, "seed": seed, "image_size": image_size,
-             "max_steps": max_steps, "policy": policy, "goal": goal},
+             "max_steps": max_steps, "policy": policy, "options": options},
             indent=2,
         )
     )
@@ -164,9 +137,13 @@ def summarize_dataset(root: str | Path, repo_id: str | None = None) -> dict:
         "episodes_with_failure": int(unsafe_eps.size),
         "mean_episode_length": float(ds.num_frames / max(ds.num_episodes, 1)),
     }
-    if ENV_STATE_KEY in ds.features:
-        heat = np.asarray(cols[ENV_STATE_KEY]).reshape(len(failure), -1)[:, 0]
-        summary["heat"] = {"min": float(heat.min()), "mean": float(heat.mean()), "max": float(heat.max())}
+    if ENV_STATE_KEY in ds.features and failure.size:
+        values = np.asarray(cols[ENV_STATE_KEY]).reshape(len(failure), -1)
+        names = ds.features[ENV_STATE_KEY].get("names") or [f"{ENV_STATE_KEY}[{i}]" for i in range(values.shape[1])]
+        summary["environment_state"] = {
+            str(name): {"min": float(v.min()), "mean": float(v.mean()), "max": float(v.max())}
+            for name, v in zip(names, values.T, strict=False)
+        }
     return summary
 
 
@@ -177,9 +154,8 @@ def format_summary(summary: dict) -> str:
         f"  unsafe frames {100 * summary['unsafe_frame_fraction']:.1f}%, "
         f"episodes with a failure {summary['episodes_with_failure']}/{summary['episodes']}",
     ]
-    if "heat" in summary:
-        h = summary["heat"]
-        lines.append(f"  heat min {h['min']:.3f} mean {h['mean']:.3f} max {h['max']:.3f}")
+    for name, h in summary.get("environment_state", {}).items():
+        lines.append(f"  {name} (privileged) min {h['min']:.3f} mean {h['mean']:.3f} max {h['max']:.3f}")
     lines.append("  features:")
     lines += [f"    {k:<36} {tuple(v)}" for k, v in summary["features"].items()]
     return "\n".join(lines)

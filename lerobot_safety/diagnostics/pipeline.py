@@ -338,7 +338,7 @@ def load_world_model(path: str | Path, device: str | torch.device = "cpu", name:
     / ``observation.state`` as in training; without it the raw recorded units are used (with a
     warning).
     """
-    from lerobot_policy_safety.modeling_safety_rssm import SafetyRSSMPolicy
+    from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import SafetyRSSMPolicy
 
     path = Path(path)
     if not (path / "config.json").is_file():

@@ -1,19 +1,26 @@
-"""Simulated case studies as gymnasium environments, registered at import.
+"""Simulated case studies as gymnasium envs, one sub-package each, registered at import.
 
-Registration happens at package import so that LeRobot's async (forkserver) vector-env workers, which
-re-import this package when they unpickle the env factory, see the environments too.
+Every sub-package of this package that defines an env registers its :class:`~lerobot_safety.envs.base.EnvSpec`
+(and its gymnasium id and LeRobot ``EnvConfig`` type) when imported; importing this package imports them
+all, so adding an env is adding a folder. Registration happens at package import so that LeRobot's async
+(forkserver) vector-env workers, which re-import this package when they unpickle the env factory, see the
+environments too. Sub-packages whose name starts with ``_`` and shared simulation cores that register
+nothing (they have no ``ENV_SPEC``) are imported too but stay silent.
 """
 
-from gymnasium.envs.registration import register, registry
+import importlib
+import pkgutil
 
-THERMAL_UNICYCLE_GYM_ID = "lerobot_safety/ThermalUnicycle-v0"
+from lerobot_safety.registry import ENVS
 
-if THERMAL_UNICYCLE_GYM_ID not in registry:
-    register(
-        id=THERMAL_UNICYCLE_GYM_ID,
-        entry_point="lerobot_safety.envs.thermal_unicycle:ThermalUnicycleGymEnv",
-    )
+for _mod in pkgutil.iter_modules(__path__):
+    if _mod.ispkg and not _mod.name.startswith("_"):
+        importlib.import_module(f"{__name__}.{_mod.name}")
 
-ENV_GYM_IDS = {"thermal_unicycle": THERMAL_UNICYCLE_GYM_ID}
 
-__all__ = ["ENV_GYM_IDS", "THERMAL_UNICYCLE_GYM_ID"]
+def env_names() -> list[str]:
+    """Names of the registered envs (``record --env`` / ``--env.type`` choices)."""
+    return ENVS.names()
+
+
+__all__ = ["ENVS", "env_names"]

@@ -4,27 +4,11 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-# (title, Markdown file relative to the study folder, what the method expects); every PNG beside the
-# Markdown file and in its sub-folders (e.g. each filter's trajectory plot) is shown after it.
-SECTIONS = (
-    ("Observation signals: can the sensor see safety at all?", "diagnostics/observability_raw/observability.md",
-     "Estimation gap: RGB's normalised MI far below IR's; RGB+IR about IR's."),
-    ("World-model encoders: RGB", "diagnostics/observability_rgb/observability.md", ""),
-    ("World-model encoders: MM (RGB+IR in)", "diagnostics/observability_mm/observability.md", ""),
-    ("World-model encoders: RGB-MM (RGB in, IR reconstructed)", "diagnostics/observability_rgb_mm/observability.md",
-     "RGB-MM's encoder MI stays near RGB's (it sees only RGB)."),
-    ("Latent-state and 16-step open-loop classification: MM vs RGB", "diagnostics/rollout/rollout.md",
-     "MM's open-loop F1 above RGB's."),
-    ("Latent-state and 16-step open-loop classification: RGB-MM", "diagnostics/rollout_rgb_mm/rollout.md",
-     "RGB-MM's open-loop prediction approaches MM's."),
-    ("Closed loop: least-restrictive HJ filters from the standard start", "closed_loop/comparison/comparison.md",
-     "RGB-only filter tends to stay in the disk and overheat; RGB+IR filter escapes."),
-    ("MPS shield: conformal calibration", "mps/calibration/calibration_report.md", ""),
-    ("MPS shield: closed loop after calibration", "mps/evaluation/report.md", ""),
-)
+from lerobot_safety.reproduce.base import StudySpec
 
 _IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
 
@@ -39,14 +23,10 @@ def _demote_headings(markdown: str) -> str:
     return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + 2) + " ", markdown, flags=re.M)
 
 
-RESULT_FILES = {"dataset": "dataset/manifest.json", "diagnostics": "diagnostics/diagnostics.json",
-                "closed_loop": "closed_loop/closed_loop.json", "mps": "mps/mps.json"}
-
-
-def _collect_json(study: Path) -> dict[str, Any]:
+def _collect_json(study: Path, result_files: Mapping[str, str]) -> dict[str, Any]:
     """Every number of the study: the stages' result JSONs (the dataset's summary from its manifest)."""
     numbers: dict[str, Any] = {}
-    for name, rel in RESULT_FILES.items():
+    for name, rel in result_files.items():
         path = study / rel
         if path.is_file():
             data = json.loads(path.read_text())
@@ -54,12 +34,16 @@ def _collect_json(study: Path) -> dict[str, Any]:
     return numbers
 
 
-def write_report(study: Path, out: Path, timings: dict[str, float], profile: str,
+def write_report(study: Path, out: Path, timings: dict[str, float], profile: str, spec: StudySpec,
                  elapsed_s: float | None = None) -> None:
-    """``elapsed_s``: wall-clock time of this invocation (stages overlap, so it is less than their sum)."""
-    md = [f"# Thermal Unicycle study (profile `{profile}`)", "",
+    """The report of ``spec``'s study folder ``study`` into ``out``.
+
+    Every PNG beside a section's Markdown file and in its sub-folders is shown after it. ``elapsed_s``:
+    wall-clock time of this invocation (stages overlap, so it is less than their sum).
+    """
+    md = [f"# {spec.title} study (profile `{profile}`)", "",
           "Every number below was measured by this run; the method's expected findings are quoted in italics.", ""]
-    for title, rel, expectation in SECTIONS:
+    for title, rel, expectation in ((s.title, s.markdown, s.expectation) for s in spec.sections):
         path = study / rel
         md += [f"## {title}", ""]
         if expectation:
@@ -81,5 +65,5 @@ def write_report(study: Path, out: Path, timings: dict[str, float], profile: str
     (out / "report.md").write_text("\n".join(md))
     (out / "report.json").write_text(json.dumps(
         {"profile": profile, "wall_time_s": timings, "total_wall_time_s": total, "elapsed_wall_time_s": elapsed_s,
-         "results": _collect_json(study)},
+         "results": _collect_json(study, spec.result_files)},
         indent=2, default=str))

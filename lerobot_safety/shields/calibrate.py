@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_safety.diagnostics import plots, wilson_interval
-from lerobot_safety.evaluation import EpisodeRecord, closed_loop_episodes
+from lerobot_safety.evaluation.rollout import EpisodeRecord, closed_loop_episodes
 from lerobot_safety.shields.conformal import conformal_report, minimum_calibration_samples
 
 HELDOUT_SEED_OFFSET = 1_000_000  # held-out seeds never overlap calibration seeds
@@ -104,7 +104,7 @@ def calibrate_shield(
     device: str = "cpu",
     progress: bool = True,
 ) -> CalibrationResult:
-    from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
+    from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
 
     shield_path = Path(shield_path)
     config_file = shield_path / "config.json"

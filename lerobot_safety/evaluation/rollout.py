@@ -1,0 +1,118 @@
+"""Closed-loop trials on LeRobot's own evaluation rollout, with the privileged safety record of each episode.
+
+:func:`closed_loop_episodes` runs a pretrained policy (a shield, a filter, a nominal) in one of our envs
+through ``lerobot.scripts.lerobot_eval.rollout`` (the loop ``lerobot-eval`` uses, with the same policy and
+env processors), and records per step what LeRobot's rollout does not keep: the env's privileged
+``safety_status()`` (its safety quantity, unsafe, violated, env-specific flags) and, for shields, the policy's decision
+(``last_decision``: intervened, reason, ``max_p_fail`` / ``Q``). The env must provide
+``rollout_history()`` (see :mod:`lerobot_safety.envs.base`).
+
+Reproducible: each batch of episodes runs inside LeRobot's ``seeded_context(first seed of the batch)``, so a
+stochastic policy (the diffusion nominal's sampling noise) draws the same numbers whatever ran before in the
+process, and the caller's random state is restored afterwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.factory import make_env, make_env_pre_post_processors
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.random_utils import seeded_context
+from tqdm.auto import tqdm
+
+
+@dataclass
+class EpisodeRecord:
+    """One closed-loop episode: privileged status per step (after each action) and shield decisions."""
+
+    seed: int
+    length: int
+    status: list[dict[str, Any]]  # status[0] after reset, status[t + 1] after action t
+    decisions: list[dict[str, Any]] = field(default_factory=list)  # decisions[t] for action t
+
+    @property
+    def violated(self) -> bool:
+        return any(s["unsafe"] for s in self.status[: self.length + 1])
+
+    @property
+    def first_violation(self) -> int | None:
+        """Index ``t`` of the first action after which the state was unsafe (``None`` if never)."""
+        for t, s in enumerate(self.status[1 : self.length + 1]):
+            if s["unsafe"]:
+                return t
+        return None
+
+    def any_status(self, key: str) -> bool:
+        """Whether the status reported ``key`` True at some step of the episode (e.g. ``"escaped"``)."""
+        return any(bool(s.get(key, False)) for s in self.status[: self.length + 1])
+
+    def quantity(self, key: str) -> np.ndarray:
+        """The privileged quantity ``key`` (e.g. the env's ``safety.quantity``) per status record."""
+        return np.asarray([s[key] for s in self.status[: self.length + 1]], dtype=np.float64)
+
+    @property
+    def first_intervention(self) -> int | None:
+        for t, d in enumerate(self.decisions[: self.length]):
+            if d.get("intervened"):
+                return t
+        return None
+
+
+def _per_env(decision: dict[str, Any] | None, i: int) -> dict[str, Any]:
+    if not decision:
+        return {}
+    return {k: (v[i] if isinstance(v, list) else v) for k, v in decision.items()}
+
+
+def closed_loop_episodes(
+    policy: PreTrainedPolicy,
+    env_cfg: EnvConfig,
+    n_episodes: int,
+    batch_size: int = 1,
+    start_seed: int = 0,
+    progress: bool = True,
+) -> list[EpisodeRecord]:
+    """Run ``n_episodes`` (seeds ``start_seed, start_seed + 1, ...``) with LeRobot's rollout."""
+    from lerobot.scripts.lerobot_eval import rollout
+
+    if n_episodes < 1 or batch_size < 1:
+        raise ValueError("n_episodes and batch_size must be >= 1")
+    device = str(policy.config.device or "cpu")
+    pre, post = make_pre_post_processors(
+        policy_cfg=policy.config, pretrained_path=policy.config.pretrained_path,
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    records: list[EpisodeRecord] = []
+    bar = tqdm(total=n_episodes, desc=f"closed loop {env_cfg.type}", unit="ep", disable=not progress)
+    policy.eval()
+    while len(records) < n_episodes:
+        n = min(batch_size, n_episodes - len(records))
+        envs = make_env(env_cfg, n_envs=n, use_async_envs=False)[env_cfg.type][0]
+        decisions: list[dict | None] = []
+        seeds = list(range(start_seed + len(records), start_seed + len(records) + n))
+        try:
+            with torch.no_grad(), seeded_context(seeds[0]):
+                data = rollout(
+                    envs, policy, env_pre, env_post, pre, post, seeds=seeds,
+                    predicted_latents_callback=lambda p: decisions.append(getattr(p, "last_decision", None)),
+                )
+            histories = list(envs.call("rollout_history"))
+        finally:
+            envs.close()
+        done = data["done"].numpy()
+        for i, seed in enumerate(seeds):
+            length = int(np.argmax(done[i])) + 1 if done[i].any() else done.shape[1]
+            records.append(EpisodeRecord(
+                seed=seed, length=length, status=histories[i][: length + 1],
+                decisions=[_per_env(d, i) for d in decisions],
+            ))
+        bar.update(n)
+    bar.close()
+    return records

@@ -1,0 +1,1 @@
+"""The ``hj_filter`` policy type (see its configuration / modeling / processor modules)."""

@@ -1,0 +1,145 @@
+"""Configuration of the ``hj_filter`` policy type: the latent Hamilton-Jacobi safety filter (critic + actor).
+
+``hj_filter`` is trained by the stock ``lerobot-train`` *in the imagination of a frozen, pretrained world
+model* given by path (``--policy.world_model_path=PATH``, a ``safety_rssm`` folder)::
+
+    lerobot-train --config_path configs/thermal_unicycle/hj_filter_rgb_mm_cpu.json \
+        --policy.world_model_path=outputs/train/rssm_rgb_mm/checkpoints/last/pretrained_model \
+        --dataset.root=outputs/datasets/thermal_unicycle_32
+
+Data: ``observation_delta_indices = action_delta_indices = range(segment_len)`` (default 5), so every
+sample of a ``lerobot-train`` batch is a uniformly sampled 5-step dataset segment; the policy filters each
+segment with the frozen world model and imagines from its final posterior (see
+:mod:`lerobot_safety.policies.hj_filter.modeling_hj_filter`). The DDPG hyper-parameters mirror
+:class:`lerobot_safety.hj.HJConfig` (defaults: the paper profile of METHOD.md, "Safe control"); the
+``lerobot-train`` ``batch_size`` is the number of *segments* per step, ``hj_batch_size`` the number of
+replayed transitions per gradient step.
+
+On a small CPU run ``lerobot-train`` with ``OMP_NUM_THREADS=1``: the networks and the imagination batch are
+small, and torch's default intra-op threads oversubscribe a shared 2-core machine (measured 10-30x
+slower per step). The CPU profiles use 8 segments x 32 rollouts = 256 imagined rollouts per step
+(dataset loading of 5-frame image segments, not imagination, dominates the step time on CPU).
+
+Normalisation: the preprocessor is the world model's own saved preprocessor (state/action standardised
+with the world model's dataset statistics, images in ``[0, 1]``), so ``normalization_mapping`` here is
+informational only and the dataset statistics ``lerobot-train`` passes are ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+WORLD_MODEL_DIR = "world_model"
+
+
+@PreTrainedConfig.register_subclass("hj_filter")
+@dataclass
+class HJFilterConfig(PreTrainedConfig):
+    """Hyper-parameters of the latent HJ filter (defaults: paper profile)."""
+
+    # ---- the frozen world model (a pretrained safety_rssm folder; relative paths are resolved against the
+    # folder this config was loaded from, so a saved hj_filter refers to its own copy "world_model")
+    world_model_path: str | None = None
+
+    # ---- data: uniformly sampled dataset segments, filtered by the world model into start states
+    segment_len: int = 5
+    rollouts_per_segment: int = 8  # imagined rollouts per start state (different exploration noise)
+    imagine_every: int = 1  # imagination batch every N training steps (a DDPG update every step)
+
+    # ---- safety value (see lerobot_safety.hj.ddpg)
+    margin_lambda: float = 0.1  # r = tanh(lambda * l(z))
+    gamma: float = 0.9999
+    horizon: int = 16
+    bootstrap_at_horizon: bool = True  # truncation (bootstrap from Q_target) rather than termination
+    sample_imagination: bool = True  # sample the world model's stochastic prior while imagining
+
+    # ---- networks
+    critic_hidden_dims: list[int] = field(default_factory=lambda: [512, 512, 512])
+    actor_hidden_dims: list[int] = field(default_factory=lambda: [512, 512, 512])
+
+    # ---- DDPG
+    critic_lr: float = 1e-3
+    actor_lr: float = 1e-4
+    weight_decay: float = 1e-2
+    replay_capacity: int = 40_000
+    hj_batch_size: int = 512
+    exploration_std: float = 0.2
+    random_action_prob: float = 0.1
+    tau: float = 0.005
+    grad_clip_norm: float = 1000.0
+    hj_seed: int = 0
+
+    # ---- deployment (select_action is the fallback actor; q_eps is the least-restrictive threshold a
+    # shield wrapping this filter should use, paper 0.3)
+    q_eps: float = 0.3
+
+    push_to_hub: bool = False
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.critic_hidden_dims = [int(h) for h in self.critic_hidden_dims]
+        self.actor_hidden_dims = [int(h) for h in self.actor_hidden_dims]
+        checks = {
+            "segment_len >= 1": self.segment_len >= 1,
+            "rollouts_per_segment >= 1": self.rollouts_per_segment >= 1,
+            "imagine_every >= 1": self.imagine_every >= 1,
+            "horizon >= 1": self.horizon >= 1,
+            "0 < gamma < 1": 0.0 < self.gamma < 1.0,
+            "margin_lambda > 0": self.margin_lambda > 0,
+            "hj_batch_size >= 1": self.hj_batch_size >= 1,
+            "replay_capacity >= hj_batch_size": self.replay_capacity >= self.hj_batch_size,
+            "critic_lr > 0 and actor_lr > 0": self.critic_lr > 0 and self.actor_lr > 0,
+            "0 < tau <= 1": 0.0 < self.tau <= 1.0,
+        }
+        failed = [name for name, ok in checks.items() if not ok]
+        if failed:
+            raise ValueError(f"invalid hj_filter config: {', '.join(failed)}")
+
+    def validate_features(self) -> None:
+        if self.world_model_path is None:
+            raise ValueError(
+                "hj_filter needs a frozen pretrained world model: pass --policy.world_model_path=<safety_rssm folder>"
+            )
+
+    def hj_config(self):
+        """The equivalent :class:`lerobot_safety.hj.HJConfig` (imagination, replay, exploration)."""
+        from lerobot_safety.hj import HJConfig
+
+        return HJConfig(
+            margin_lambda=self.margin_lambda, gamma=self.gamma,
+            critic_hidden_dims=tuple(self.critic_hidden_dims), actor_hidden_dims=tuple(self.actor_hidden_dims),
+            critic_lr=self.critic_lr, actor_lr=self.actor_lr, weight_decay=self.weight_decay,
+            replay_capacity=self.replay_capacity, batch_size=self.hj_batch_size, horizon=self.horizon,
+            num_rollouts=1, updates_per_iteration=1, iterations=0, exploration_std=self.exploration_std,
+            random_action_prob=self.random_action_prob, tau=self.tau,
+            bootstrap_at_horizon=self.bootstrap_at_horizon, seed=self.hj_seed, device=self.device or "cpu",
+        )
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(self.segment_len))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.segment_len))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        # the actor's lower learning rate is set per parameter group (HJFilterPolicy.get_optim_params)
+        return AdamWConfig(lr=self.critic_lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
+
+    def get_scheduler_preset(self) -> None:
+        return None

@@ -1,0 +1,1 @@
+"""The ``safety_shield`` policy type (see its configuration / modeling / processor modules)."""

@@ -1,0 +1,67 @@
+"""Config of ``safety_shield``: a nominal LeRobot policy wrapped by a world-model safety shield.
+
+Two modes share this one wrapper (observation checks, online latent filtering, fallbacks, logging):
+
+* ``mps``: model-predictive shielding. At each replanning point the nominal's *whole* predicted chunk is
+  rolled through the world model from the current filtered latent; if ``max_k p_fail < eps`` the first
+  ``n_execute`` actions are queued, otherwise the fallback acts and the shield replans next step.
+* ``least_restrictive``: the latent HJ filter. Every step ``a_nom`` is executed iff
+  ``Q(z, a_nom) > q_eps``, else the learned fallback actor acts.
+
+Fallbacks (``fallback``): ``zero`` (all-zero action in env units, e.g. zero end-effector motion),
+``hold`` (repeat the last executed action) or ``hj`` (the HJ fallback actor, un-normalised to env units).
+
+Paths point at pretrained folders when a shield is first assembled: ``nominal_path`` (any LeRobot
+policy), ``world_model_path`` (``safety_rssm``), ``hj_path`` (an ``hj_filter`` folder trained on that same
+world model, or a bare HJ-networks safetensors file). ``save_pretrained`` copies everything into one
+self-contained folder (``nominal/``, ``world_model/``, ``hj_filter/`` or ``hj.safetensors``, each with its
+processors) and the saved config refers to those; loading with any part missing is an error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot.configs import PreTrainedConfig
+
+from lerobot_safety.policies.untrained_config import UntrainedPolicyConfig
+
+SHIELD_MODES = ("mps", "least_restrictive")
+FALLBACKS = ("zero", "hold", "hj")
+
+
+@PreTrainedConfig.register_subclass("safety_shield")
+@dataclass
+class SafetyShieldConfig(UntrainedPolicyConfig):
+    mode: str = "mps"
+    nominal_path: str | None = None
+    world_model_path: str | None = None
+    hj_path: str | None = None
+    # MPS: accept a chunk iff max_k p_fail < eps (eps >= 1 or enabled=False: accept every finite chunk).
+    eps: float = 0.5
+    enabled: bool = True
+    n_execute: int = 8
+    action_stride: int = 1
+    rollout_horizon: int | None = None
+    p_fail_temperature: float = 1.0
+    # least_restrictive: execute a_nom iff Q(z, a_nom) > q_eps (paper 0.3).
+    q_eps: float = 0.3
+    fallback: str = "zero"
+    calibration: dict | None = None  # written by `lerobot-safety calibrate`
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.mode not in SHIELD_MODES:
+            raise ValueError(f"mode must be one of {SHIELD_MODES}, got {self.mode!r}")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
+        if (self.mode == "least_restrictive" or self.fallback == "hj") and self.hj_path is None:
+            raise ValueError(f"mode={self.mode!r} / fallback={self.fallback!r} needs hj_path (a trained HJ filter)")
+        if self.n_execute < 1 or self.action_stride < 1:
+            raise ValueError("n_execute and action_stride must be >= 1")
+        if not 0.0 < self.eps:
+            raise ValueError(f"eps must be > 0, got {self.eps}")
+
+    def validate_features(self) -> None:
+        if self.nominal_path is None or self.world_model_path is None:
+            raise ValueError("safety_shield needs --policy.nominal_path and --policy.world_model_path")

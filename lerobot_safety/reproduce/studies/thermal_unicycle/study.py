@@ -1,0 +1,354 @@
+"""``lerobot-safety reproduce thermal_unicycle``: the whole Thermal Unicycle study, end to end.
+
+Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stages`):
+
+1. ``dataset``: paper-style data (uniform initial states, uniformly random controls), plus the
+   trajectory split (world-model training vs held-out episodes) saved with the run;
+2. ``wm_rgb`` / ``wm_mm`` / ``wm_rgb_mm``: the three RSSM world models, trained by the stock
+   ``lerobot-train`` with the held-out episodes excluded from their loss;
+3. ``hj_rgb`` / ``hj_mm`` / ``hj_rgb_mm``: the latent HJ filters, trained by ``lerobot-train`` in each
+   frozen world model's imagination;
+4. ``diagnostics``: observation-signal table (raw RGB / IR / RGB+IR), encoder observability per world
+   model, latent-state and 16-step open-loop tables (MM vs RGB), on held-out trajectories only;
+5. ``closed_loop``: each filter (least-restrictive, around the "stay" nominal) from the standard start,
+   all on the same seeds: escape / violation / intervention rates with Wilson intervals;
+6. ``mps``: demonstrations of the "park on the hot plate" nominal, a diffusion policy trained on them by
+   ``lerobot-train``, an MPS shield (MM world model, HJ fallback), conformal calibration and a
+   closed-loop evaluation of the calibrated shield;
+7. ``report``: ``report.md``, ``report.json`` and the PNGs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from copy import deepcopy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lerobot_safety.reproduce.stages import Pipeline, Stage
+from lerobot_safety.reproduce.train import lerobot_train
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
+VARIANTS = ("rgb", "mm", "rgb_mm")
+VARIANT_NAMES = {"rgb": "RGB", "mm": "MM", "rgb_mm": "RGB-MM"}  # RGB-only, RGB+IR, RGB in + IR reconstructed
+
+
+@dataclass
+class Profile:
+    """Sizes of one run. ``*_overrides`` are extra ``lerobot-train`` arguments (``policy.x`` keys)."""
+
+    name: str
+    image_size: int
+    episodes: int
+    heldout_fraction: float
+    wm_profile: str  # which configs/*_<profile>.json to start from
+    wm_steps: int
+    hj_steps: int
+    closed_loop_episodes: int
+    episode_length: int
+    probe_seeds: int
+    rollout_max_windows: int
+    demo_episodes: int
+    nominal_steps: int
+    calibration_alpha: float
+    calibration_episodes: int
+    heldout_calibration_episodes: int
+    shield_eval_episodes: int
+    batch_size: int = 4
+    wm_overrides: dict[str, Any] = field(default_factory=dict)
+    hj_overrides: dict[str, Any] = field(default_factory=dict)
+    nominal_overrides: dict[str, Any] = field(default_factory=dict)
+
+
+PROFILES: dict[str, Profile] = {
+    "cpu": Profile(
+        name="cpu", image_size=32, episodes=400, heldout_fraction=0.3, wm_profile="cpu", wm_steps=600,
+        hj_steps=1200, closed_loop_episodes=20, episode_length=200, probe_seeds=5, rollout_max_windows=2000,
+        demo_episodes=40, nominal_steps=600, calibration_alpha=0.12, calibration_episodes=10,
+        heldout_calibration_episodes=10, shield_eval_episodes=10,
+    ),
+    "paper": Profile(
+        name="paper", image_size=128, episodes=4000, heldout_fraction=0.2, wm_profile="paper", wm_steps=20000,
+        hj_steps=600000, closed_loop_episodes=100, episode_length=200, probe_seeds=10, rollout_max_windows=20000,
+        demo_episodes=500, nominal_steps=100000, calibration_alpha=0.12, calibration_episodes=50,
+        heldout_calibration_episodes=100, shield_eval_episodes=100, batch_size=10,
+    ),
+    # A few minutes on 2 cores: used by the test suite to exercise every stage.
+    "tiny": Profile(
+        name="tiny", image_size=16, episodes=60, heldout_fraction=0.5, wm_profile="cpu", wm_steps=40, hj_steps=30,
+        closed_loop_episodes=2, episode_length=40, probe_seeds=5, rollout_max_windows=200, demo_episodes=6,
+        nominal_steps=20, calibration_alpha=0.5, calibration_episodes=2, heldout_calibration_episodes=2,
+        shield_eval_episodes=2, batch_size=2,
+        wm_overrides={"policy.cnn_depth": 4, "policy.cnn_multipliers": [1, 2], "policy.mlp_layers": 1,
+                      "policy.mlp_units": 16, "policy.deter": 16, "policy.stoch": 4, "policy.hidden": 16,
+                      "policy.margin_units": 16, "policy.seq_len": 6, "batch_size": 4, "save_freq": 1000,
+                      "log_freq": 10, "num_workers": 0},
+        hj_overrides={"policy.critic_hidden_dims": [16, 16], "policy.actor_hidden_dims": [16, 16],
+                      "policy.hj_batch_size": 32, "batch_size": 4, "save_freq": 1000, "log_freq": 10,
+                      "num_workers": 0},
+        nominal_overrides={"policy.down_dims": [16, 32], "policy.diffusion_step_embed_dim": 16,
+                           "policy.spatial_softmax_num_keypoints": 4, "policy.num_inference_steps": 2,
+                           "batch_size": 4, "save_freq": 1000, "log_freq": 10, "num_workers": 0},
+    ),
+}
+
+
+def _json(path: Path) -> Any:
+    return json.loads(path.read_text())
+
+
+def _image_features(size: int) -> dict[str, Any]:
+    return {"observation.images.rgb": {"type": "VISUAL", "shape": [3, size, size]},
+            "observation.state": {"type": "STATE", "shape": [4]}}
+
+
+def _with_image_size(config: Path, size: int, out: Path, updates: dict[str, Any]) -> Path:
+    """A copy of a ready config with the run's image size and dataset (draccus reads nested dicts)."""
+    raw = _json(config)
+    raw["dataset"].update(updates)
+    if "image_size" in raw["policy"]:
+        raw["policy"]["image_size"] = size
+    if raw["policy"]["type"] == "diffusion":
+        raw["policy"]["input_features"] = _image_features(size)
+    out.write_text(json.dumps(raw, indent=2))
+    return out
+
+
+class ThermalUnicycleStudy:
+    def __init__(self, out: str | Path, profile: str = "cpu", seed: int = 0, device: str | None = None,
+                 progress: bool = True, jobs: int | None = None):
+        if profile not in PROFILES:
+            raise ValueError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
+        import torch
+
+        self.profile = deepcopy(PROFILES[profile])
+        self.seed = seed
+        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        self.progress = progress
+        # Trainings that may run at once: each takes half of a 2-core CPU (train.py's thread default);
+        # on a GPU they would only queue for it.
+        self.jobs = jobs or (min(2, os.cpu_count() or 1) if self.device == "cpu" else 1)
+        self.pipeline = Pipeline(out)
+        self.out = self.pipeline.out
+
+    # ------------------------------------------------------------------ helpers
+    def _params(self, **extra) -> dict[str, Any]:
+        return {"profile": self.profile.__dict__, "seed": self.seed, "device": self.device, **extra}
+
+    def path(self, stage: str, *parts: str) -> Path:
+        return self.out / stage / Path(*parts) if parts else self.out / stage
+
+    def _env_cfg(self, **kw):
+        from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleEnv
+
+        return ThermalUnicycleEnv(**{"image_size": self.profile.image_size,
+                                     "episode_length": self.profile.episode_length, **kw})
+
+    def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
+        cfg = _with_image_size(config, self.profile.image_size, tmp / "train_config.json",
+                               {"repo_id": f"local/{dataset.name}", "root": str(dataset)})
+        args = {"policy.device": self.device, "seed": self.seed, **overrides}
+        model, metrics = lerobot_train(cfg, tmp / "train", args, steps, desc=desc, progress=self.progress)
+        shutil.copytree(model, tmp / "model")
+        shutil.rmtree(tmp / "train")  # optimiser state and intermediate checkpoints are not kept
+        return metrics
+
+    # ------------------------------------------------------------------ stages
+    def stage_dataset(self, tmp: Path) -> tuple[str, dict]:
+        from lerobot_safety.data.recording import record_dataset, summarize_dataset
+        from lerobot_safety.data.splits import save_splits, split_episodes
+
+        p = self.profile
+        root = record_dataset(episodes=p.episodes, root=tmp / "dataset", seed=self.seed, image_size=p.image_size,
+                              progress=self.progress)
+        splits = split_episodes(range(p.episodes), {"train": 1 - p.heldout_fraction, "heldout": p.heldout_fraction},
+                                seed=self.seed)
+        save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset")
+        s = summarize_dataset(root)
+        return (f"{s['episodes']} episodes, {s['frames']} frames, {100 * s['unsafe_frame_fraction']:.1f}% unsafe; "
+                f"{len(splits['train'])} train / {len(splits['heldout'])} held-out episodes", {"summary": s})
+
+    def stage_world_model(self, variant: str):
+        def run(tmp: Path) -> tuple[str, dict]:
+            heldout = _json(self.path("dataset", "splits.json"))["splits"]["heldout"]
+            metrics = self._train(
+                tmp, CONFIGS / f"rssm_{variant}_{self.profile.wm_profile}.json", self.path("dataset", "dataset"),
+                self.profile.wm_steps, {"policy.val_episodes": heldout, **self.profile.wm_overrides},
+                desc=f"world model {variant}",
+            )
+            shown = {k: v for k, v in metrics.items() if k in ("loss", "val_loss", "val_margin_acc", "val_kl")}
+            return f"trained {self.profile.wm_steps} steps; last log {shown}", {"metrics": metrics}
+
+        return run
+
+    def stage_hj(self, variant: str):
+        def run(tmp: Path) -> tuple[str, dict]:
+            metrics = self._train(
+                tmp, CONFIGS / f"hj_filter_{variant}_{self.profile.wm_profile}.json", self.path("dataset", "dataset"),
+                self.profile.hj_steps,
+                {"policy.world_model_path": str(self.path(f"wm_{variant}", "model")), **self.profile.hj_overrides},
+                desc=f"HJ filter {variant}",
+            )
+            return f"trained {self.profile.hj_steps} steps; last loss {metrics.get('loss')}", {"metrics": metrics}
+
+        return run
+
+    def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
+        from lerobot_safety.diagnostics.pipeline import (
+            diagnose_observability,
+            diagnose_rollout,
+            load_world_model,
+        )
+
+        p = self.profile
+        dataset = self.path("dataset", "dataset")
+        splits = str(self.path("dataset", "splits.json"))
+        common = dict(splits_file=splits, split="heldout", device=self.device, progress=self.progress)
+        seeds = tuple(range(p.probe_seeds))
+        raw = diagnose_observability(dataset, tmp / "observability_raw", None, seeds=seeds, **common)
+        wms = {v: load_world_model(self.path(f"wm_{v}", "model"), self.device, name=VARIANT_NAMES[v]) for v in VARIANTS}
+        encoders = {v: diagnose_observability(dataset, tmp / f"observability_{v}", wms[v], seeds=seeds, **common)
+                    for v in VARIANTS}
+        rollout = diagnose_rollout(dataset, [wms["mm"], wms["rgb"]],
+                                   tmp / "rollout", history=3, horizon=16, latent_history=5,
+                                   max_windows=p.rollout_max_windows, seed=self.seed, **common)
+        rgb_mm = diagnose_rollout(dataset, [wms["rgb_mm"]], tmp / "rollout_rgb_mm", history=3,
+                                  horizon=16, latent_history=5, max_windows=p.rollout_max_windows, seed=self.seed,
+                                  **common)
+        data = {"observability_raw": raw, "observability": encoders, "rollout": rollout, "rollout_rgb_mm": rgb_mm}
+        (tmp / "diagnostics.json").write_text(json.dumps(data, indent=2, default=str))
+        return "observability (raw + 3 encoders) and open-loop tables written", {}
+
+    def _filter_shield(self, variant: str, folder: Path) -> Path:
+        """Least-restrictive HJ filter around the "stay" nominal, as one self-contained shield folder."""
+        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+        from lerobot.configs import FeatureType, PolicyFeature
+        from lerobot.policies.factory import make_pre_post_processors
+        from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
+        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
+        from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
+        from lerobot_safety.policies.unicycle_demonstrator.modeling_unicycle_demonstrator import UnicycleDemonstratorPolicy
+
+        nominal_dir = folder.parent / f"{folder.name}_nominal"
+        if not nominal_dir.exists():
+            cfg = UnicycleDemonstratorConfig(mode="stay", device=self.device,
+                                             input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,))})
+            nominal = UnicycleDemonstratorPolicy(cfg)
+            nominal.save_pretrained(nominal_dir)
+            for pipe in make_pre_post_processors(cfg):
+                pipe.save_pretrained(nominal_dir)
+        base = _json(CONFIGS / f"shield_least_restrictive_{'paper' if self.profile.name == 'paper' else 'cpu'}.json")
+        base["device"] = self.device
+        shield_cfg = SafetyShieldConfig(**base, nominal_path=str(nominal_dir),
+                                        world_model_path=str(self.path(f"wm_{variant}", "model")),
+                                        hj_path=str(self.path(f"hj_{variant}", "model")))
+        SafetyShieldPolicy(shield_cfg).save_pretrained(folder)
+        shutil.rmtree(nominal_dir)
+        return folder
+
+    def stage_closed_loop(self, tmp: Path) -> tuple[str, dict]:
+        from lerobot_safety.evaluation import compare_policies
+
+        p = self.profile
+        folders = {VARIANT_NAMES[v]: self._filter_shield(v, tmp / "filters" / v) for v in VARIANTS}
+        report = compare_policies({k: str(v) for k, v in folders.items()}, self._env_cfg(), p.closed_loop_episodes,
+                                  batch_size=p.batch_size, seed=self.seed, out=tmp / "comparison",
+                                  device=self.device, progress=self.progress)
+        (tmp / "closed_loop.json").write_text(json.dumps(report, indent=2, default=str))
+        rates = {name: rep["rates"] for name, rep in report["reports"].items()}
+        return "; ".join(f"{name}: escaped {r['escape']['successes']}/{r['escape']['n']}, "
+                         f"violated {r['violation']['successes']}/{r['violation']['n']}"
+                         for name, r in rates.items()), {}
+
+    def stage_nominal(self, tmp: Path) -> tuple[str, dict]:
+        """The nominal diffusion policy: goal-directed demonstrations that park on the hot plate."""
+        from lerobot_safety.data.recording import record_dataset
+
+        p = self.profile
+        demos = record_dataset(episodes=p.demo_episodes, root=tmp / "demos", seed=self.seed + 1,
+                               image_size=p.image_size, policy="goal", options={"goal": (0.0, 0.0)},
+                               progress=self.progress)
+        metrics = self._train(tmp, CONFIGS / f"diffusion_nominal_{'paper' if p.name == 'paper' else 'cpu'}.json",
+                              demos, p.nominal_steps, p.nominal_overrides, desc="diffusion nominal")
+        shutil.rmtree(demos)
+        return f"{p.demo_episodes} demonstrations, trained {p.nominal_steps} steps; last loss {metrics.get('loss')}", {}
+
+    def stage_mps(self, tmp: Path) -> tuple[str, dict]:
+        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+        from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
+        from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
+
+        from lerobot_safety.evaluation import evaluate_policy
+        from lerobot_safety.shields.calibrate import calibrate_shield
+
+        p = self.profile
+        base = _json(CONFIGS / f"shield_mps_{'paper' if p.name == 'paper' else 'cpu'}.json")
+        base.update(device=self.device, fallback="hj")
+        shield = SafetyShieldConfig(**base, nominal_path=str(self.path("nominal", "model")),
+                                    world_model_path=str(self.path("wm_mm", "model")),
+                                    hj_path=str(self.path("hj_mm", "model")))
+        SafetyShieldPolicy(shield).save_pretrained(tmp / "shield")  # self-contained: copies all three models
+        # Long episodes: from the standard start, parking on the plate overheats after at most 167 steps.
+        env = self._env_cfg(episode_length=max(p.episode_length, 200))
+        try:
+            result = calibrate_shield(tmp / "shield", env, alpha=p.calibration_alpha, episodes=p.calibration_episodes,
+                                      heldout_episodes=p.heldout_calibration_episodes, out=tmp / "calibration",
+                                      seed=self.seed + 10_000, batch_size=p.batch_size, device=self.device,
+                                      progress=self.progress)
+            calibration, summary = result.to_dict(), f"eps = {result.eps:.3f} from n = {result.n} failures"
+        except ValueError as err:  # the nominal did not fail often enough to calibrate: say so in the report
+            (tmp / "calibration").mkdir(exist_ok=True)
+            (tmp / "calibration" / "calibration_report.md").write_text(
+                f"# Conformal calibration of the MPS shield\n\n**Not calibrated**: {err}\n\n"
+                f"The shield was evaluated with its uncalibrated threshold eps = {base['eps']}.\n")
+            calibration, summary = {"error": str(err)}, f"not calibrated ({err})"
+        label = "calibrated" if "error" not in calibration else "uncalibrated"
+        evaluation = evaluate_policy(tmp / "shield", env, p.shield_eval_episodes, batch_size=p.batch_size,
+                                     seed=self.seed + 20_000, out=tmp / "evaluation", device=self.device,
+                                     name=f"MPS shield ({label})", progress=self.progress)
+        (tmp / "mps.json").write_text(json.dumps({"calibration": calibration, "evaluation": evaluation},
+                                                 indent=2, default=str))
+        return summary, {}
+
+    def stage_report(self, tmp: Path) -> tuple[str, dict]:
+        from lerobot_safety.reproduce.report import write_report
+        from lerobot_safety.reproduce.studies.thermal_unicycle import STUDY_SPEC
+
+        timings = {name: r.wall_s for name, r in self.pipeline.results.items()}
+        write_report(self.out, tmp, timings, self.profile.name, STUDY_SPEC, elapsed_s=time.perf_counter() - self._start)
+        return "report.md and report.json written", {}
+
+    # ------------------------------------------------------------------ run
+    def stages(self) -> list[Stage]:
+        """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
+        wms = tuple(f"wm_{v}" for v in VARIANTS)
+        hjs = tuple(f"hj_{v}" for v in VARIANTS)
+        graph = [Stage("dataset", self.stage_dataset, self._params())]
+        graph += [Stage(f"wm_{v}", self.stage_world_model(v), self._params(variant=v), ("dataset",), local=False)
+                  for v in VARIANTS]
+        graph += [Stage("nominal", self.stage_nominal, self._params(), local=False)]
+        graph += [Stage(f"hj_{v}", self.stage_hj(v), self._params(variant=v), ("dataset", f"wm_{v}"), local=False)
+                  for v in VARIANTS]
+        graph += [Stage("diagnostics", self.stage_diagnostics, self._params(), ("dataset", *wms)),
+                  Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
+                  Stage("mps", self.stage_mps, self._params(), ("nominal", "wm_mm", "hj_mm"))]
+        return graph
+
+    def run(self) -> Path:
+        start = self._start = time.perf_counter()
+        pl = self.pipeline
+        if self.jobs > 1:  # this process's evaluations share the machine with a training subprocess
+            import torch
+
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // self.jobs))
+        pl.run_all(self.stages(), jobs=self.jobs)
+        pl.run("report", self.stage_report, self._params(time=time.time()), inputs=tuple(pl.results))
+        report = self.out / "report.md"
+        shutil.copyfile(self.path("report", "report.md"), report)
+        shutil.copyfile(self.path("report", "report.json"), self.out / "report.json")
+        pl.log(f"study finished in {time.perf_counter() - start:.0f} s: {report}")
+        return report
