@@ -16,7 +16,11 @@ import numpy as np
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from lerobot_safety.envs.thermal_unicycle import (  # noqa: E402
-    _RGB_BODY, _RGB_DISK, ThermalUnicycleGymEnv, inside_disk, ir_intensity,
+    _RGB_BODY,
+    _RGB_DISK,
+    ThermalUnicycleGymEnv,
+    inside_disk,
+    ir_intensity,
 )
 
 

@@ -5,12 +5,12 @@ import logging
 from pathlib import Path
 
 import draccus
-import pytest
-
 import lerobot.policies  # noqa: F401  (registers LeRobot's own policy types, e.g. diffusion)
 import lerobot_env_safety  # noqa: F401
-import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+import pytest
 from conftest import REPO_ROOT
+
+import lerobot_safety.policies  # noqa: F401  (registers our policy types)
 
 logging.getLogger("lerobot.configs.policies").setLevel(logging.ERROR)
 TRAIN_CONFIGS = sorted(p for p in (REPO_ROOT / "lerobot_safety").rglob("configs/*.json") if "policy" in json.loads(p.read_text()))

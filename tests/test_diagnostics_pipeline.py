@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_safety.diagnostics.cli import add_diagnose_parser
+from lerobot_safety.cli.diagnose import add_parsers
 from lerobot_safety.diagnostics.pipeline import (
     SafetyFrames,
     WorldModel,
@@ -30,11 +30,13 @@ from lerobot_safety.diagnostics.pipeline import (
     load_safety_frames,
     load_world_model,
     make_windows,
+    model_inputs,
     observability_table,
     raw_signal_embeddings,
     resolve_episodes,
 )
 from lerobot_safety.diagnostics.stats import safety_confusion
+from lerobot_safety.world_models.rssm import RSSMWorldModel
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -54,8 +56,8 @@ def simulate_frames(episodes: int, image_size: int, seed: int) -> SafetyFrames:
     """Thermal Unicycle frames exactly as `record_dataset` records them (random controls, uniform
     initial states), without writing a dataset."""
     from lerobot_safety.data.recording import episode_seed
-    from lerobot_safety.envs.thermal_unicycle.demonstrator import UnicycleDemonstrator
     from lerobot_safety.envs import thermal_unicycle as tu
+    from lerobot_safety.envs.thermal_unicycle.demonstrator import UnicycleDemonstrator
 
     env = tu.ThermalUnicycleGymEnv(image_size=image_size, init_distribution="uniform", episode_length=100)
     cols: dict[str, list] = {k: [] for k in ("ep", "fr", "unsafe", "action", "state", "rgb", "ir")}
@@ -156,13 +158,13 @@ def two_models(small_frames, held_out) -> list[WorldModel]:
     for i, mods in enumerate((("rgb",), ("rgb", "ir"))):
         model = tiny_rssm(mods)
         train_briefly(model, small_frames, train_eps, steps=25, seed=i)
-        models.append(WorldModel(model, name="+".join(mods), held_out_episodes=held_out))
+        models.append(WorldModel(RSSMWorldModel(model), name="+".join(mods), held_out_episodes=held_out))
     return models
 
 
 def run_cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="lerobot-safety")
-    add_diagnose_parser(parser.add_subparsers(dest="command", required=True))
+    add_parsers(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     return args.func(args)
 
@@ -240,7 +242,7 @@ def test_diagnose_observability_raw_cli_outputs_consistent(small_dataset, tmp_pa
 def test_observability_world_model_encoder_branches(small_dataset, small_frames, two_models, tmp_path):
     mm = two_models[1]
     emb = encoder_embeddings(mm, small_frames, batch_size=500, progress=False)
-    dims = {m: mm.model.encoders[m].out_dim for m in ("rgb", "ir")}
+    dims = {m: mm.model.rssm.encoders[m].out_dim for m in ("rgb", "ir")}
     assert {k: v.shape for k, v in emb.items()} == {
         "rgb": (len(small_frames), dims["rgb"]), "ir": (len(small_frames), dims["ir"]),
         "rgb+ir": (len(small_frames), dims["rgb"] + dims["ir"])}
@@ -248,7 +250,7 @@ def test_observability_world_model_encoder_branches(small_dataset, small_frames,
     with torch.no_grad():
         obs = {m: torch.from_numpy(small_frames.images[m][:7]).movedim(-1, -3).float()[None] / 255
                for m in ("rgb", "ir")}
-        e = mm.model.encode(obs)[0].numpy()
+        e = mm.model.rssm.encode(obs)[0].numpy()
     np.testing.assert_allclose(emb["rgb+ir"][:7], e, rtol=1e-4, atol=1e-5)
     # RGB-only model: just RGB
     assert set(encoder_embeddings(two_models[0], small_frames, progress=False)) == {"rgb"}
@@ -275,7 +277,7 @@ def test_observability_clear_errors(small_dataset, unlabeled_dataset, tmp_path):
     with pytest.raises(ValueError, match="not a safety dataset.*observation.failure"):
         diagnose_observability(unlabeled_dataset, tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="not a safety dataset"):
-        diagnose_rollout(unlabeled_dataset, [WorldModel(tiny_rssm(("rgb",)))], tmp_path / "y", episodes=[0],
+        diagnose_rollout(unlabeled_dataset, [WorldModel(RSSMWorldModel(tiny_rssm(("rgb",))))], tmp_path / "y", episodes=[0],
                          progress=False)
     with pytest.raises(ValueError, match="no image stream"):
         diagnose_observability(small_dataset, tmp_path / "x", modalities=["tactile"], progress=False)
@@ -289,7 +291,7 @@ def test_observability_clear_errors(small_dataset, unlabeled_dataset, tmp_path):
 
 
 def test_episodes_argument():
-    from lerobot_safety.diagnostics.cli import _episodes_arg
+    from lerobot_safety.cli.diagnose import _episodes_arg
 
     assert _episodes_arg("0-4,9, 2") == [0, 1, 2, 3, 4, 9]
     for bad in ("", "5-3", "a-b", "x"):
@@ -360,9 +362,9 @@ def test_imagination_is_aligned_with_filtering(small_frames, two_models):
     np.testing.assert_array_equal(roll["true_unsafe"], small_frames.unsafe[windows[:, history:]])
     np.testing.assert_array_equal(roll["pred_unsafe"], roll["margin"] < 0)
     with torch.no_grad():
-        obs, actions = wm.inputs(small_frames, windows)
-        _, prior = wm.model.observe(obs, actions, sample=False)
-        ref = wm.model.margin(wm.model.features(prior))[:, history].numpy()
+        obs, actions = model_inputs(wm, small_frames, windows)
+        _, prior = wm.model.rssm.observe(obs, actions, sample=False)
+        ref = wm.model.rssm.margin(wm.model.rssm.features(prior))[:, history].numpy()
     np.testing.assert_allclose(roll["margin"][:, 0], ref, rtol=1e-4, atol=1e-5)
     # latent-state check: the posterior after the window's last frame vs that frame's label
     lat = latent_state_predictions(wm, small_frames, windows[:, :5], batch_size=7, progress=False)
@@ -424,6 +426,7 @@ def test_rollout_checkpoint_cli(small_dataset, tmp_path):
     from lerobot.configs import FeatureType
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.feature_utils import dataset_to_policy_features
+
     from lerobot_safety.policies.safety_rssm.configuration_safety_rssm import SafetyRSSMConfig
     from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import SafetyRSSMPolicy
     from lerobot_safety.policies.safety_rssm.processor_safety_rssm import make_safety_rssm_pre_post_processors
@@ -446,7 +449,7 @@ def test_rollout_checkpoint_cli(small_dataset, tmp_path):
     wm = load_world_model(ckpt)
     assert wm.name == "rgb_mm" and wm.held_out_episodes == policy.config.val_episodes and len(wm.held_out_episodes) == 8
     frames = load_safety_frames(small_dataset, episodes=wm.held_out_episodes, modalities=["rgb"], progress=False)
-    _, actions = wm.inputs(frames, np.arange(5))
+    _, actions = model_inputs(wm, frames, np.arange(5))
     mean, std = (torch.as_tensor(ds.meta.stats["action"][k], dtype=torch.float32) for k in ("mean", "std"))
     torch.testing.assert_close(actions, (torch.from_numpy(frames.action[:5]) - mean) / (std + 1e-8))
 

@@ -24,6 +24,7 @@ from conftest import REPO_ROOT, cli, cli_env
 pytestmark = pytest.mark.slow
 
 from lerobot_safety.reproduce.studies.thermal_unicycle.study import CONFIGS  # noqa: E402
+
 STEPS = 300
 HELDOUT_EPISODES, HELDOUT_SEED, PROBE_SEEDS = 120, 101, range(10)
 

@@ -11,15 +11,17 @@ import sys
 import gymnasium as gym
 import pytest
 import torch
+from conftest import cli, cli_env
+from factories import save_with_processors, tiny_rssm_config
 from lerobot.envs.utils import preprocess_observation
 from safetensors.torch import load_file, save_file
 
 import lerobot_safety.policies  # noqa: F401  (registers our policy types)
-from conftest import cli, cli_env
-from factories import save_with_processors, tiny_rssm_config
 from lerobot_safety.policies.hj_filter.configuration_hj_filter import HJFilterConfig
-from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
 from lerobot_safety.policies.hj_filter.modeling_hj_filter import HJFilterPolicy
+from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
+    UnicycleDemonstratorConfig,
+)
 from lerobot_safety.shields.nominal import IncompleteCheckpointError, load_policy_strict
 
 IMG = 16

@@ -7,14 +7,14 @@ import subprocess
 import sys
 
 import pytest
+from conftest import REPO_ROOT, cli
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
-
-from conftest import REPO_ROOT, cli
 
 
 def _our_choices(registry) -> set[str]:
     import lerobot_env_safety  # noqa: F401
+
     import lerobot_safety.policies  # noqa: F401  (registers our policy types)
 
     return {

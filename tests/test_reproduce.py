@@ -6,8 +6,8 @@ import re
 import subprocess
 
 import pytest
-
 from conftest import cli
+
 from lerobot_safety.reproduce.stages import Pipeline
 
 

@@ -12,6 +12,8 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from safetensors.torch import load_file, save_file
+
 from lerobot_safety.policies.safety_rssm.configuration_safety_rssm import SafetyRSSMConfig
 from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import (
     CheckpointMismatchError,
@@ -19,8 +21,6 @@ from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import (
     WorldModelIsNotAPolicyError,
 )
 from lerobot_safety.policies.safety_rssm.processor_safety_rssm import make_safety_rssm_pre_post_processors
-from safetensors.torch import load_file, save_file
-
 from lerobot_safety.world_models import RSSM, LatentState, RSSMConfig, diag_gaussian_kl, hinge_margin_loss
 
 RGB, IR, FAIL = "observation.images.rgb", "observation.images.ir", "observation.failure"

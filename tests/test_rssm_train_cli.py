@@ -76,6 +76,7 @@ def evaluate(model_dir: Path, data: dict[str, torch.Tensor], episode: torch.Tens
     """Independent evaluation: cut every episode into consecutive seq_len windows, filter them with the
     checkpoint's RSSM (after its saved preprocessor) and compare sign(l) with the labels on every frame."""
     from lerobot.policies.factory import make_pre_post_processors
+
     from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import SafetyRSSMPolicy
 
     policy = SafetyRSSMPolicy.from_pretrained(model_dir)

@@ -9,16 +9,18 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import cli
+from factories import save_with_processors, tiny_diffusion_config, tiny_rssm_config
 from lerobot.envs.utils import preprocess_observation
 
 import lerobot_safety.policies  # noqa: F401  (registers our policy types)
-from lerobot_safety.reproduce.studies.thermal_unicycle.study import CONFIGS as TU_CONFIGS
-from conftest import REPO_ROOT, cli
-from factories import save_with_processors, tiny_diffusion_config, tiny_rssm_config
-from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
-from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
-from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
 from lerobot_safety.evaluation import EpisodeRecord
+from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
+from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
+from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
+    UnicycleDemonstratorConfig,
+)
+from lerobot_safety.reproduce.studies.thermal_unicycle.study import CONFIGS as TU_CONFIGS
 from lerobot_safety.shields.calibrate import failure_inducing_score
 from lerobot_safety.shields.mps import (
     chunk_max_failure_probability,

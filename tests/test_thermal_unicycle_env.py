@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 
 import lerobot_safety  # noqa: F401  (registers the gym id)
-from lerobot_safety.envs.thermal_unicycle import THERMAL_UNICYCLE_GYM_ID
 from lerobot_safety.envs import thermal_unicycle as tu
-from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleGymEnv, dynamics_step
+from lerobot_safety.envs.thermal_unicycle import THERMAL_UNICYCLE_GYM_ID, ThermalUnicycleGymEnv, dynamics_step
 
 
 def test_dynamics_inside_disk_by_hand():

@@ -30,17 +30,21 @@ __all__ = [
 from lerobot_safety.diagnostics.pipeline import (  # noqa: E402
     SafetyFrames,
     WorldModel,
+    check_frames,
     diagnose_observability,
     diagnose_rollout,
     disagreement_confusions,
     load_safety_frames,
     load_world_model,
+    model_inputs,
     raw_signal_embeddings,
 )
 
 __all__ += [
     "SafetyFrames",
     "WorldModel",
+    "check_frames",
+    "model_inputs",
     "diagnose_observability",
     "diagnose_rollout",
     "disagreement_confusions",

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,6 +57,8 @@ from lerobot_safety.data.schema import (
 from lerobot_safety.data.splits import load_splits
 from lerobot_safety.diagnostics.plots import plot_frame_strips
 from lerobot_safety.diagnostics.stats import SafetyConfusion, observability_probe, safety_confusion
+from lerobot_safety.world_models.base import STATE_MODALITY
+from lerobot_safety.world_models.loading import LoadedWorldModel
 
 logger = logging.getLogger(__name__)
 
@@ -252,125 +254,57 @@ def resolve_episodes(
 # ==================================================================================================
 # world models
 # ==================================================================================================
-@dataclass
-class WorldModel:
-    """An RSSM plus what is needed to feed it dataset frames.
-
-    Attributes:
-        model: the :class:`~lerobot_safety.world_models.rssm.RSSM` core.
-        name: label in tables and file names.
-        preprocess: maps a batch dict with dataset keys (images ``[..., 3, H, W]`` in ``[0, 1]``,
-            ``action``, ``observation.state``) to model units (the LeRobot preprocessor of the
-            checkpoint); ``None`` = identity.
-        held_out_episodes: episodes the model never trained on (``config.val_episodes``) or ``None``.
-        path: checkpoint folder, if loaded from one.
-    """
-
-    model: Any
-    name: str = "world_model"
-    preprocess: Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]] | None = None
-    held_out_episodes: list[int] | None = None
-    path: Path | None = None
-
-    @property
-    def config(self) -> Any:
-        return self.model.config
-
-    @property
-    def image_inputs(self) -> list[str]:
-        return [m for m in self.config.input_modalities if m in self.config.image_shapes]
-
-    @property
-    def image_targets(self) -> list[str]:
-        return [m for m in self.config.reconstruction_targets if m in self.config.image_shapes]
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.model.parameters()).device
-
-    def check_frames(self, frames: SafetyFrames) -> None:
-        """Raise ``ValueError`` if the frames lack a modality the model reads or have other image sizes."""
-        for m in self.config.input_modalities:
-            if m == "state":
-                if frames.state is None:
-                    raise ValueError(f"world model {self.name!r} reads observation.state, which the dataset lacks")
-                continue
-            if m not in frames.images:
-                raise ValueError(
-                    f"world model {self.name!r} reads the image modality {m!r}, which the dataset lacks "
-                    f"(it records {sorted(frames.images)})"
-                )
-            want = tuple(self.config.image_shapes[m])
-            h, w, c = frames.images[m].shape[1:]
-            if (c, h, w) != want:
-                raise ValueError(f"world model {self.name!r} expects {m} images of shape {want} (C, H, W); "
-                                 f"the dataset has {(c, h, w)}")
-
-    def inputs(self, frames: SafetyFrames, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Model observations ``{m: [*rows.shape, ...]}`` and actions ``[*rows.shape, A]`` of ``rows``."""
-        device = self.device
-        batch: dict[str, torch.Tensor] = {}
-        for m in self.config.input_modalities:
-            if m == "state":
-                batch[STATE_KEY] = torch.from_numpy(frames.state[rows]).to(device)
-            else:
-                img = torch.from_numpy(frames.images[m][rows]).to(device)
-                batch[image_key(m)] = img.movedim(-1, -3).float().div_(255.0)
-        batch[ACTION_KEY] = torch.from_numpy(frames.action[rows]).to(device)
-        if self.preprocess is not None:
-            batch = self.preprocess(batch)
-        obs = {m: batch[STATE_KEY if m == "state" else image_key(m)].to(device) for m in self.config.input_modalities}
-        return obs, batch[ACTION_KEY].to(device=device, dtype=torch.float32)
+WorldModel = LoadedWorldModel
+"""The diagnostics' world model: :class:`lerobot_safety.world_models.loading.LoadedWorldModel`."""
 
 
-def _model_name(path: Path) -> str:
-    skip = {"pretrained_model", "checkpoints", "last"}
-    for part in reversed(path.resolve().parts):
-        if part not in skip and not part.isdigit():
-            return part
-    return path.name
+def check_frames(wm: WorldModel, frames: SafetyFrames) -> None:
+    """Raise ``ValueError`` if the frames lack a modality the model reads or have other image sizes."""
+    for m in wm.model.input_modalities:
+        if m == STATE_MODALITY:
+            if frames.state is None:
+                raise ValueError(f"world model {wm.name!r} reads observation.state, which the dataset lacks")
+            continue
+        if m not in frames.images:
+            raise ValueError(
+                f"world model {wm.name!r} reads the image modality {m!r}, which the dataset lacks "
+                f"(it records {sorted(frames.images)})"
+            )
+        want = tuple(wm.model.modality_shapes[m])
+        h, w, c = frames.images[m].shape[1:]
+        if (c, h, w) != want:
+            raise ValueError(f"world model {wm.name!r} expects {m} images of shape {want} (C, H, W); "
+                             f"the dataset has {(c, h, w)}")
+
+
+def model_inputs(wm: WorldModel, frames: SafetyFrames, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Model observations ``{m: [*rows.shape, ...]}`` and actions ``[*rows.shape, A]`` of ``rows``."""
+    device = wm.device
+    batch: dict[str, torch.Tensor] = {}
+    for m in wm.model.input_modalities:
+        if m == STATE_MODALITY:
+            batch[STATE_KEY] = torch.from_numpy(frames.state[rows]).to(device)
+        else:
+            img = torch.from_numpy(frames.images[m][rows]).to(device)
+            batch[image_key(m)] = img.movedim(-1, -3).float().div_(255.0)
+    batch[ACTION_KEY] = torch.from_numpy(frames.action[rows]).to(device)
+    if wm.preprocessor is not None:
+        batch = wm.preprocessor(batch)
+    obs = {m: x.to(device) for m, x in wm.model.observations(batch).items()}
+    return obs, batch[ACTION_KEY].to(device=device, dtype=torch.float32)
 
 
 def load_world_model(path: str | Path, device: str | torch.device = "cpu", name: str | None = None) -> WorldModel:
-    """Load a ``safety_rssm`` checkpoint (``SafetyRSSMPolicy.from_pretrained``) and its preprocessor.
+    """Load a world-model checkpoint with its preprocessor (the one strict loader,
+    :func:`lerobot_safety.world_models.loading.load_world_model`)."""
+    from lerobot_safety.world_models.loading import load_world_model as _load
 
-    The preprocessor saved next to the weights (``policy_preprocessor.json``) standardises ``action``
-    / ``observation.state`` as in training; without it the raw recorded units are used (with a
-    warning).
-    """
-    from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import SafetyRSSMPolicy
-
-    path = Path(path)
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"{path} is not a world-model checkpoint (no config.json)")
-    try:
-        policy = SafetyRSSMPolicy.from_pretrained(str(path))
-    except RuntimeError as err:  # e.g. CheckpointMismatchError: a checkpoint of another model version
-        raise ValueError(f"cannot load the world model {path}: {err}") from err
-    policy.to(device)
-    policy.eval()
-    preprocess = None
-    if (path / "policy_preprocessor.json").is_file():
-        from lerobot.processor import PolicyProcessorPipeline
-        from lerobot.processor.converters import batch_to_transition, transition_to_batch
-
-        pipeline = PolicyProcessorPipeline.from_pretrained(
-            str(path), config_filename="policy_preprocessor.json",
-            overrides={"device_processor": {"device": str(device)}},
-            to_transition=batch_to_transition, to_output=transition_to_batch,
-        )
-        preprocess = pipeline
-    else:
-        logger.warning("%s has no policy_preprocessor.json: actions are fed to the world model unnormalised", path)
-    val = policy.config.val_episodes
-    return WorldModel(model=policy.model, name=name or _model_name(path), preprocess=preprocess,
-                      held_out_episodes=list(val) if val else None, path=path)
+    return _load(path, device, name)
 
 
 def _as_world_model(wm: WorldModel | str | Path, device: str | torch.device) -> WorldModel:
     if isinstance(wm, WorldModel):
-        wm.model.eval()
-        return wm
+        return wm.eval()
     return load_world_model(wm, device=device)
 
 
@@ -450,26 +384,21 @@ def raw_signal_embeddings(
 @torch.no_grad()
 def encoder_embeddings(wm: WorldModel, frames: SafetyFrames, batch_size: int = 256,
                        progress: bool = True) -> dict[str, np.ndarray]:
-    """Per image input modality the output of the RSSM's encoder branch ``Enc_m(norm_m(o^m))``
-    (CNN + MLP, the part of the embedding ``e_t`` that modality contributes), plus their
-    concatenation (``e_t`` restricted to images) when the model reads more than one image modality."""
-    wm.check_frames(frames)
-    model = wm.model
-    model.eval()
+    """Per image input modality the world model's encoder embedding (:meth:`LatentWorldModel.encode_modalities`;
+    for the RSSM ``Enc_m(norm_m(o^m))``, the part of ``e_t`` that modality contributes), plus their
+    concatenation when the model reads more than one image modality."""
+    check_frames(wm, frames)
+    wm.eval()
     mods = wm.image_inputs
     if not mods:
         raise ValueError(f"world model {wm.name!r} reads no image modality")
-    channels_last = getattr(model.config, "channels_last", False)
     out: dict[str, np.ndarray] = {}
     for m in mods:
         parts = []
         for start in tqdm(range(0, len(frames), batch_size), desc=f"encoding {m} ({wm.name})", unit="batch",
                           disable=not progress, leave=False):
             x = torch.from_numpy(frames.images[m][start : start + batch_size]).to(wm.device)
-            x = model.normalizers[m](x.movedim(-1, 1).float().div_(255.0))
-            if channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            parts.append(model.encoders[m](x).float().cpu().numpy())
+            parts.append(wm.model.encode_modalities({m: x.movedim(-1, 1).float().div_(255.0)})[m].float().cpu().numpy())
         out[m] = np.concatenate(parts)
     if len(mods) > 1:
         out["+".join(mods)] = np.concatenate([out[m] for m in mods], axis=1)
@@ -739,9 +668,8 @@ def filter_and_imagine(
         raise ValueError(f"windows must be [W, history + horizon = {history + horizon}]; got {windows.shape}")
     if history < 1 or horizon < 1:
         raise ValueError(f"history and horizon must be >= 1; got {history}, {horizon}")
-    wm.check_frames(frames)
-    model = wm.model
-    model.eval()
+    check_frames(wm, frames)
+    model = wm.eval().model
     margins, feats = [], []
     keep = np.zeros(len(windows), dtype=bool)
     if keep_features is not None:
@@ -749,12 +677,9 @@ def filter_and_imagine(
     for start in tqdm(range(0, len(windows), batch_size), desc=f"open-loop rollouts ({wm.name})", unit="batch",
                       disable=not progress, leave=False):
         rows = windows[start : start + batch_size]
-        obs, actions = wm.inputs(frames, rows[:, :history])
+        obs, actions = model_inputs(wm, frames, rows[:, :history])
         act_all = _actions(wm, frames, rows[:, history - 1 : history - 1 + horizon])  # a_t .. a_{t+H-1}
-        post, _ = model.observe(obs, actions, sample=False)
-        start_state = post.map(lambda x: x[:, -1])
-        imagined = model.imagine(start_state, act_all, sample=False)
-        f = model.features(imagined)
+        f = model.imagine(model.filter(obs, actions)[:, -1], act_all, sample=False)
         margins.append(model.margin(f).float().cpu())
         sel = np.flatnonzero(keep[start : start + len(rows)])
         if sel.size:
@@ -773,8 +698,8 @@ def _actions(wm: WorldModel, frames: SafetyFrames, rows: np.ndarray) -> torch.Te
     batch = {ACTION_KEY: torch.from_numpy(frames.action[rows]).to(wm.device)}
     if frames.state is not None:  # LeRobot's processor pipeline needs an observation in the batch
         batch[STATE_KEY] = torch.from_numpy(frames.state[rows]).to(wm.device)
-    if wm.preprocess is not None:
-        batch = wm.preprocess(batch)
+    if wm.preprocessor is not None:
+        batch = wm.preprocessor(batch)
     return batch[ACTION_KEY].to(device=wm.device, dtype=torch.float32)
 
 
@@ -783,16 +708,14 @@ def latent_state_predictions(wm: WorldModel, frames: SafetyFrames, windows: np.n
                              progress: bool = True) -> dict[str, np.ndarray]:
     """Latent-state check: filter each window ``[W, L]`` (posterior mean from the zero state) and classify
     the posterior after its ``L``-th frame (unsafe iff ``l(f) < 0``) against the label of that frame."""
-    wm.check_frames(frames)
-    model = wm.model
-    model.eval()
+    check_frames(wm, frames)
+    model = wm.eval().model
     margins = []
     for start in tqdm(range(0, len(windows), batch_size), desc=f"latent-state check ({wm.name})", unit="batch",
                       disable=not progress, leave=False):
         rows = windows[start : start + batch_size]
-        obs, actions = wm.inputs(frames, rows)
-        post, _ = model.observe(obs, actions, sample=False)
-        margins.append(model.margin(model.features(post.map(lambda x: x[:, -1]))).float().cpu())
+        obs, actions = model_inputs(wm, frames, rows)
+        margins.append(model.margin(model.filter(obs, actions)[:, -1]).float().cpu())
     margin = torch.cat(margins).numpy() if margins else np.empty((0,), np.float32)
     return {"margin": margin, "pred_unsafe": margin < 0, "true_unsafe": frames.unsafe[windows[:, -1]]}
 
@@ -972,7 +895,7 @@ def diagnose_rollout(
         preds[wm.name] = roll["pred_unsafe"]
         per_step[wm.name] = _per_step(roll["pred_unsafe"], roll["true_unsafe"])
         entry: dict[str, Any] = {"path": str(wm.path) if wm.path else None,
-                                 "input_modalities": list(wm.config.input_modalities),
+                                 "input_modalities": list(wm.model.input_modalities),
                                  "open_loop": conf.to_dict(), "per_step": per_step[wm.name]}
         open_tables[wm.name] = conf
         if len(lat_windows):

@@ -15,7 +15,9 @@ at import. Generic code reads only the spec:
 The env itself is a gymnasium env with LeRobot's observation conventions: ``pixels = {modality: HxWx3
 uint8}`` and ``agent_pos`` (float32, what the robot knows about itself); its ``info`` carries ``unsafe``,
 ``violated``, ``is_success`` and the privileged quantities; ``rollout_history()`` returns the per-step
-status dicts (after reset, then after each step) for the closed-loop records.
+status dicts (after reset, then after each step) for the closed-loop records. The history is cleared only
+by a reset with ``options={lerobot.envs.utils.NEW_ROLLOUT_OPTION: True}`` (LeRobot's rollout starts that
+way); gymnasium's same-step autoresets keep appending, so the history survives them.
 """
 
 from __future__ import annotations

@@ -72,6 +72,18 @@ class LatentDynamics:
             raise ValueError(f"action bounds must be finite with high > low; got low={low}, high={high}")
         self.action_low, self.action_high = low, high
 
+    @classmethod
+    def from_world_model(cls, world_model, action_low: Tensor | None = None, action_high: Tensor | None = None,
+                         sample: bool = False) -> LatentDynamics:
+        """The imagination of any :class:`~lerobot_safety.world_models.base.LatentWorldModel`: one
+        ``imagine`` step per transition (``sample``: draw from a stochastic prior) and its ``margin``."""
+
+        def step(z: Tensor, a: Tensor) -> Tensor:
+            return world_model.imagine(z, a[:, None], sample=sample)[:, 0]
+
+        return cls(step_fn=step, margin_fn=world_model.margin, latent_dim=world_model.latent_dim,
+                   action_dim=world_model.action_dim, action_low=action_low, action_high=action_high)
+
     def step(self, z: Tensor, a: Tensor) -> Tensor:
         """One latent step with shape checking (``[B, D], [B, A] -> [B, D]``)."""
         z_next = self.step_fn(z, a)

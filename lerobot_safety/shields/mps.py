@@ -20,14 +20,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_safety.world_models.rssm import RSSM, LatentState
+from lerobot_safety.world_models.base import LatentWorldModel, failure_probability
 
-
-def failure_probability(margin: Tensor, temperature: float = 1.0) -> Tensor:
-    """``p_fail = sigmoid(-l(z) / tau)``: 0.5 on the margin's zero level set, monotone decreasing in ``l``."""
-    if temperature <= 0:
-        raise ValueError(f"temperature must be > 0, got {temperature}")
-    return torch.sigmoid(-margin / temperature)
+__all__ = ["ChunkVerdict", "chunk_max_failure_probability", "failure_probability", "mps_verdict", "subsample_chunk"]
 
 
 def subsample_chunk(chunk: Tensor, action_stride: int, horizon: int | None = None) -> Tensor:
@@ -40,8 +35,8 @@ def subsample_chunk(chunk: Tensor, action_stride: int, horizon: int | None = Non
 
 @torch.no_grad()
 def chunk_max_failure_probability(
-    model: RSSM,
-    latent: LatentState,
+    model: LatentWorldModel,
+    latent: Tensor,
     chunks: Tensor,
     temperature: float = 1.0,
     action_stride: int = 1,
@@ -49,8 +44,9 @@ def chunk_max_failure_probability(
 ) -> Tensor:
     """Worst predicted failure probability of each candidate chunk.
 
-    ``latent``: filtered states ``[B, ...]``; ``chunks``: normalised world-model actions ``[B, H, A]``
-    or ``[B, C, H, A]`` (``C`` candidates per state). Returns ``[B]`` or ``[B, C]``.
+    ``latent``: filtered latents ``[B, D]`` of any :class:`LatentWorldModel`; ``chunks``: normalised
+    world-model actions ``[B, H, A]`` or ``[B, C, H, A]`` (``C`` candidates per state). Returns ``[B]`` or
+    ``[B, C]``.
     """
     single = chunks.dim() == 3
     if single:
@@ -61,10 +57,9 @@ def chunk_max_failure_probability(
     actions = subsample_chunk(chunks, action_stride, horizon)
     if actions.shape[2] == 0:
         raise ValueError("empty action chunk: nothing to roll out")
-    start = latent.map(lambda x: x.repeat_interleave(cands, dim=0))
-    states = model.imagine(start, actions.reshape(batch * cands, *actions.shape[2:]), sample=False)
-    margins = model.margin(model.features(states))  # [B*C, K]
-    worst = failure_probability(margins, temperature).amax(dim=-1).reshape(batch, cands)
+    start = latent.repeat_interleave(cands, dim=0)
+    latents = model.imagine(start, actions.reshape(batch * cands, *actions.shape[2:]), sample=False)
+    worst = model.failure_probability(latents, temperature).amax(dim=-1).reshape(batch, cands)  # over [B*C, K]
     return worst[:, 0] if single else worst
 
 

@@ -64,9 +64,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_safety.world_models.base import STATE_MODALITY, LatentWorldModel
+
 __all__ = [
     "CNN_NORMS",
     "RSSM",
+    "RSSMWorldModel",
     "STATE_MODALITY",
     "LatentState",
     "RSSMConfig",
@@ -77,8 +80,6 @@ __all__ = [
     "margin_sign_metrics",
 ]
 
-STATE_MODALITY = "state"
-"""Conventional name of the proprioceptive vector modality (``observation.state``)."""
 
 CNN_NORMS = ("channel", "group")
 # Inputs of the margin head l: "features" = f_t = concat(h_t, z_t), or "stoch" = z_t alone. The current
@@ -491,13 +492,19 @@ class RSSM(nn.Module):
                 lead = batch
             elif batch != lead:
                 raise ValueError(f"modality {m!r} has batch shape {tuple(batch)}, others {tuple(lead)}")
-            flat = x.reshape(-1, *shape)
-            if m in cfg.image_shapes:
-                flat = self.normalizers[m](flat.to(self.img_in.weight.dtype))
-                if cfg.channels_last:
-                    flat = flat.contiguous(memory_format=torch.channels_last)
-            embeds.append(self.encoders[m](flat).reshape(*batch, -1))
+            embeds.append(self.encode_modality(m, x.reshape(-1, *shape)).reshape(*batch, -1))
         return torch.cat(embeds, -1)
+
+    def encode_modality(self, modality: str, x: Tensor) -> Tensor:
+        """The encoder branch of one input modality on flat frames ``[N, *shape] -> [N, E_m]``
+        (``Enc_m(norm_m(o^m))`` for images): the part of ``e_t`` this modality contributes."""
+        if modality not in self.encoders:
+            raise KeyError(f"{modality!r} is not an input modality; inputs: {list(self.encoders)}")
+        if modality in self.config.image_shapes:
+            x = self.normalizers[modality](x.to(self.img_in.weight.dtype))
+            if self.config.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+        return self.encoders[modality](x)
 
     # ------------------------------------------------------------------------------ filtering
     def observe(
@@ -751,3 +758,54 @@ def margin_sign_metrics(margin: Tensor, unsafe: Tensor, mask: Tensor) -> dict[st
     if n_unsafe > 0 and n_safe > 0:
         out["margin_bal_acc"] = 0.5 * (out["margin_tpr"] + out["margin_tnr"])
     return out
+
+
+class RSSMWorldModel(LatentWorldModel):
+    """The :class:`RSSM` behind the world-model protocol (:mod:`lerobot_safety.world_models.base`).
+
+    The latent is the feature ``f = concat(h, z)`` with ``z`` the posterior / prior *mean* (filtering and
+    imagination are deterministic unless ``imagine(sample=True)``): it is a complete state for the prior
+    step, whose only inputs are ``h`` and ``z``. The adapter holds no state and no parameters of its own.
+    """
+
+    def __init__(self, rssm: RSSM):
+        self.rssm = rssm
+        cfg = rssm.config
+        self.input_modalities = tuple(cfg.input_modalities)
+        self.reconstruction_targets = tuple(cfg.reconstruction_targets)
+        self.modality_shapes = {**cfg.image_shapes, **{m: (d,) for m, d in cfg.vector_dims.items()}}
+        self.action_dim = int(cfg.action_dim)
+        self.latent_dim = int(cfg.feature_dim)
+
+    @property
+    def device(self) -> torch.device:
+        return self.rssm.img_in.weight.device
+
+    def state(self, latent: Tensor) -> LatentState:
+        """The :class:`LatentState` of flat latents (``mean = z``, ``std = 1``: unused by the prior step)."""
+        if latent.shape[-1] != self.latent_dim:
+            raise ValueError(f"latents must have {self.latent_dim} features, got shape {tuple(latent.shape)}")
+        d = self.rssm.config.deter
+        stoch = latent[..., d:]
+        return LatentState(latent[..., :d], stoch, torch.zeros_like(stoch), torch.ones_like(stoch))
+
+    def filter(self, obs: Mapping[str, Tensor], actions: Tensor, is_first: Tensor | None = None) -> Tensor:
+        posterior, _ = self.rssm.observe(obs, actions, is_first=is_first, sample=False)
+        return self.rssm.features(posterior)
+
+    def filter_step(self, latent: Tensor | None, obs: Mapping[str, Tensor], prev_action: Tensor | None) -> Tensor:
+        state = None if latent is None else self.state(latent)
+        posterior, _ = self.rssm.filter_step(state, obs, None if latent is None else prev_action, sample=False)
+        return self.rssm.features(posterior)
+
+    def imagine(self, latent: Tensor, actions: Tensor, sample: bool = False) -> Tensor:
+        return self.rssm.features(self.rssm.imagine(self.state(latent), actions, sample=sample))
+
+    def margin(self, latent: Tensor) -> Tensor:
+        return self.rssm.margin(latent)
+
+    def encode_modalities(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        return {m: self.rssm.encode_modality(m, x) for m, x in obs.items()}
+
+    def decode(self, latent: Tensor, targets: Sequence[str] | None = None) -> dict[str, Tensor]:
+        return self.rssm.decode(latent, targets)

@@ -79,8 +79,9 @@ from lerobot_safety.hj import (
     hj_ddpg_loss,
     save_hj_networks,
 )
-from lerobot_safety.shields.nominal import IncompleteCheckpointError, action_normalizer, load_policy_strict
-from lerobot_safety.world_models.rssm import LatentState
+from lerobot_safety.shields.nominal import IncompleteCheckpointError
+from lerobot_safety.world_models.base import modality_key
+from lerobot_safety.world_models.loading import load_world_model
 
 from .configuration_hj_filter import WORLD_MODEL_DIR, HJFilterConfig
 
@@ -102,15 +103,14 @@ class HJFilterPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         device = config.device or "cpu"
-        world_model, self.wm_pre, self.wm_post = load_policy_strict(config.world_model_path, device)
-        if not (hasattr(world_model, "model") and hasattr(world_model.model, "filter_step")):
-            raise TypeError(f"{config.world_model_path} is a {world_model.name!r} policy, not an RSSM world model")
-        world_model.requires_grad_(False)
-        self.world_model = world_model.eval()  # a frozen submodule: its weights travel in model.safetensors
-        rssm = world_model.model
-        self.action_dim = int(world_model.config.output_features[ACTION].shape[0])
-        self.latent_dim = int(rssm.config.feature_dim)
-        self._wm_normalizer = action_normalizer(self.wm_pre)
+        loaded = load_world_model(config.world_model_path, device)
+        self.wm_pre, self.wm_post = loaded.preprocessor, loaded.postprocessor
+        loaded.policy.requires_grad_(False)
+        self.world_model = loaded.policy.eval()  # a frozen submodule: its weights travel in model.safetensors
+        self.wm = loaded.model  # the world-model protocol (every use of the world model goes through it)
+        self.action_dim = int(loaded.action_feature.shape[0])
+        self.latent_dim = int(self.wm.latent_dim)
+        self._wm_normalizer = loaded.action_normalizer()
         low, high = self._normalised_action_box()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.hj_seed)
@@ -118,9 +118,9 @@ class HJFilterPolicy(PreTrainedPolicy):
                 self.latent_dim, self.action_dim, config.critic_hidden_dims, config.actor_hidden_dims, low, high
             )
         # The filter reads what the world model reads, and acts in its action space.
-        config.input_features = dict(world_model.config.input_features)
-        config.output_features = dict(world_model.config.output_features)
-        config.normalization_mapping = dict(world_model.config.normalization_mapping)
+        config.input_features = dict(self.world_model.config.input_features)
+        config.output_features = dict(self.world_model.config.output_features)
+        config.normalization_mapping = dict(self.world_model.config.normalization_mapping)
         self._trainer: HJTrainer | None = None
         self._filter: HJSafetyFilter | None = None
         self._train_calls = 0
@@ -147,15 +147,6 @@ class HJFilterPolicy(PreTrainedPolicy):
             self._filter = HJSafetyFilter(self.networks, eps=self.config.q_eps)
         return self._filter
 
-    def _wm_step(self, z: Tensor, a: Tensor) -> Tensor:
-        """One imagined prior step of the frozen world model on flat features ``[B, deter + stoch]``."""
-        rssm = self.world_model.model
-        d = rssm.config.deter
-        stoch = z[:, d:]
-        state = LatentState(z[:, :d], stoch, torch.zeros_like(stoch), torch.ones_like(stoch))
-        nxt = rssm.imagine(state, a[:, None], sample=self.config.sample_imagination)
-        return rssm.features(nxt)[:, 0]
-
     @property
     def trainer(self) -> HJTrainer:
         """The imagination + replay machinery of :class:`lerobot_safety.hj.HJTrainer` on :attr:`networks`.
@@ -163,10 +154,9 @@ class HJFilterPolicy(PreTrainedPolicy):
         Only its ``imagine``/``buffer``/``generator`` are used; ``lerobot-train``'s optimiser trains the
         networks (the trainer's own optimisers are never stepped)."""
         if self._trainer is None:
-            dynamics = LatentDynamics(
-                step_fn=self._wm_step, margin_fn=self.world_model.model.margin, latent_dim=self.latent_dim,
-                action_dim=self.action_dim, action_low=self.networks.action_low.detach().cpu(),
-                action_high=self.networks.action_high.detach().cpu(),
+            dynamics = LatentDynamics.from_world_model(
+                self.wm, self.networks.action_low.detach().cpu(), self.networks.action_high.detach().cpu(),
+                sample=self.config.sample_imagination,
             )
 
             def no_sampling(_n: int) -> Tensor:
@@ -193,8 +183,8 @@ class HJFilterPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def start_states(self, batch: dict[str, Tensor]) -> Tensor:
         """Posterior features ``[B', D]`` at the last valid frame of each segment (finite rows only)."""
-        wm = self.world_model
-        obs = wm.observations(batch, wm.config.model_input_modalities)
+        wm = self.wm
+        obs = wm.observations(batch)
         actions = batch[ACTION]
         if actions.dim() != 3:
             raise ValueError(
@@ -203,13 +193,12 @@ class HJFilterPolicy(PreTrainedPolicy):
             )
         b, t = actions.shape[:2]
         pad = torch.zeros(b, t, dtype=torch.bool, device=actions.device)
-        for key in [*wm.config.input_keys, ACTION]:
+        for key in [*(modality_key(m) for m in wm.input_modalities), ACTION]:
             flag = batch.get(f"{key}_is_pad")
             if flag is not None:
                 pad |= flag.reshape(b, t).to(device=actions.device, dtype=torch.bool)
         last = ((~pad).sum(1) - 1).clamp_min(0)
-        posterior, _ = wm.model.observe(obs, actions, sample=False)
-        feats = wm.model.features(posterior)[torch.arange(b, device=actions.device), last]
+        feats = wm.filter(obs, actions)[torch.arange(b, device=actions.device), last]
         return feats[torch.isfinite(feats).all(-1)]
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
@@ -245,12 +234,12 @@ class HJFilterPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ deployment: the fallback policy
     def reset(self) -> None:
         """Forget the filtered latent and the previous action (call at every env reset)."""
-        self._latent: LatentState | None = None
+        self._latent: Tensor | None = None  # the filtered latent [B, D]
         self._prev_action: Tensor | None = None
         self.last_decision: dict[str, Any] | None = None
 
     def _check_observation(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        obs = self.world_model.observations(batch, self.world_model.config.model_input_modalities)
+        obs = self.wm.observations(batch)
         sizes = set()
         for m, x in obs.items():
             if not isinstance(x, Tensor):
@@ -272,11 +261,11 @@ class HJFilterPolicy(PreTrainedPolicy):
         try:
             obs = self._check_observation(batch)
             batch_size = next(iter(obs.values())).shape[0]
-            if self._latent is not None and self._latent.deter.shape[0] != batch_size:
+            if self._latent is not None and self._latent.shape[0] != batch_size:
                 self.reset()
             prev = self._prev_action if self._latent is not None else None
-            self._latent, _ = self.world_model.model.filter_step(self._latent, obs, prev, sample=False)
-            z = self.world_model.model.features(self._latent).to(device)
+            self._latent = self.wm.filter_step(self._latent, obs, prev)
+            z = self._latent.to(device)
         except Exception as err:  # fail closed: safe default now, fresh latent next step
             reason = f"{FALLBACK_REASON} (safe default: {type(err).__name__}: {err})"
             logger.warning("hj_filter: %s", reason)

@@ -33,16 +33,12 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamConfig
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES
 
-STATE_MODALITY = "state"
+from lerobot_safety.world_models.base import STATE_MODALITY, modality_key
+from lerobot_safety.world_models.rssm import CNN_NORMS
+
 IMAGE_NORMALIZATIONS = ("fixed", "dataset_stats")
-CNN_NORMS = ("channel", "group")
-
-
-def modality_key(modality: str) -> str:
-    """Dataset key of a modality name: ``"rgb" -> "observation.images.rgb"``, ``"state" -> "observation.state"``."""
-    return OBS_STATE if modality == STATE_MODALITY else f"{OBS_IMAGES}.{modality}"
 
 
 @PreTrainedConfig.register_subclass("safety_rssm")

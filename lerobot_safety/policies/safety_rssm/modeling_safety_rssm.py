@@ -28,7 +28,7 @@ from torch import Tensor
 
 from lerobot_safety.checkpoints import CheckpointMismatchError, load_state_dict_strict  # noqa: F401
 from lerobot_safety.data.splits import split_episodes
-from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig
+from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig, RSSMWorldModel
 
 from .configuration_safety_rssm import SafetyRSSMConfig, modality_key
 
@@ -92,6 +92,7 @@ class SafetyRSSMPolicy(PreTrainedPolicy):
             self._check_dataset(config, dataset_meta)
         config.validate_features()
         self.model = RSSM(rssm_config_from_policy_config(config))
+        self.world_model = RSSMWorldModel(self.model)  # the world-model protocol view (no parameters of its own)
         if config.image_normalization == "dataset_stats":
             self._set_image_stats(dataset_stats)
         if config.val_episodes is None and config.val_fraction > 0 and dataset_meta is not None:

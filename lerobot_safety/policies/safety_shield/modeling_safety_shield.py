@@ -32,7 +32,8 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
-from lerobot_safety.shields.nominal import NominalChunker, action_normalizer, load_policy_strict
+from lerobot_safety.shields.nominal import NominalChunker, load_policy_strict
+from lerobot_safety.world_models.loading import load_world_model
 
 from .configuration_safety_shield import SafetyShieldConfig
 
@@ -56,18 +57,17 @@ class SafetyShieldPolicy(PreTrainedPolicy):
         self.config = config
         device = config.device or "cpu"
         self.nominal, self.nominal_pre, self.nominal_post = load_policy_strict(config.nominal_path, device)
-        self.world_model, self.wm_pre, self.wm_post = load_policy_strict(config.world_model_path, device)
-        if not hasattr(self.world_model, "observe_step"):
-            raise TypeError(f"{config.world_model_path} is a {self.world_model.name!r} policy, not a world model")
+        self.wm = load_world_model(config.world_model_path, device)  # the world-model protocol + processors
+        self.world_model, self.wm_pre, self.wm_post = self.wm.policy, self.wm.preprocessor, self.wm.postprocessor
         self.chunker = NominalChunker(self.nominal)
-        self._wm_normalizer = action_normalizer(self.wm_pre)
+        self._wm_normalizer = self.wm.action_normalizer()
         self.hj = self.hj_policy = None
         if config.hj_path is not None:
             self._load_hj(Path(config.hj_path), device)
         self._check_compatible()
-        self.action_dim = int(self.world_model.config.output_features[ACTION].shape[0])
+        self.action_dim = int(self.wm.action_feature.shape[0])
         # Features of the wrapped policy, as lerobot-eval / make_policy expect them.
-        config.input_features = {**self.world_model.config.input_features, **self.nominal.config.input_features}
+        config.input_features = {**self.wm.input_features, **self.nominal.config.input_features}
         config.output_features = dict(self.nominal.config.output_features)
         self.decision_log: list[dict[str, Any]] = []
         self.last_decision: dict[str, Any] | None = None
@@ -95,7 +95,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
         if nom is None or wm is None or tuple(nom.shape) != tuple(wm.shape):
             raise ValueError(f"nominal action {nom} and world-model action {wm} differ")
         if self.hj is not None:
-            feat_dim = self.world_model.model.config.feature_dim
+            feat_dim = self.wm.model.latent_dim
             if self.hj.latent_dim != feat_dim or self.hj.action_dim != int(wm.shape[0]):
                 raise ValueError(
                     f"HJ filter expects latents of {self.hj.latent_dim} and actions of {self.hj.action_dim}; "
@@ -104,7 +104,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
 
     @property
     def required_inputs(self) -> dict[str, tuple[int, ...]]:
-        feats = {**self.world_model.config.input_features, **self.nominal.config.input_features}
+        feats = {**self.wm.input_features, **self.nominal.config.input_features}
         return {k: tuple(ft.shape) for k, ft in feats.items() if ft.type is not FeatureType.ACTION}
 
     def _check_observation(self, batch: dict[str, Tensor]) -> int:
@@ -149,7 +149,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ LeRobot API
     def reset(self) -> None:
-        self.world_model.reset()
+        self._latent: Tensor | None = None  # the world model's filtered latent [B, D]
         self.chunker.reset()
         self._queue: Tensor | None = None  # [B, n_execute, A] certified env-unit actions
         self._queue_len: Tensor | None = None  # [B] actions left in the queue
@@ -183,7 +183,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             action, degraded = self._fallback(batch_size, features)
             info.update(intervened=[True] * batch_size, reason=[reason + (f" ({degraded})" if degraded else "")] * batch_size,
                         max_p_fail=[float("nan")] * batch_size, q_value=[float("nan")] * batch_size)
-            self.world_model.reset()
+            self._latent = None
             self.chunker.reset()
             self._queue = self._queue_len = self._queue_fill = None
             self._prev_wm_action = None
@@ -199,13 +199,13 @@ class SafetyShieldPolicy(PreTrainedPolicy):
     def _decide(self, batch: dict[str, Tensor], batch_size: int, info: dict[str, Any]) -> tuple[Tensor, dict]:
         wm_in = self.wm_pre(dict(batch))
         nom_in = self.nominal_pre(dict(batch))
-        latent = self.world_model.observe_step(wm_in, self._prev_wm_action)
-        features = self.world_model.model.features(latent)
+        self._latent = latent = self.wm.model.filter_step(self._latent, self.wm.model.observations(wm_in),
+                                                          self._prev_wm_action)
         if self.config.mode == "least_restrictive":
-            return self._decide_least_restrictive(nom_in, features, batch_size, info)
-        return self._decide_mps(nom_in, latent, features, batch_size, info)
+            return self._decide_least_restrictive(nom_in, latent, batch_size, info)
+        return self._decide_mps(nom_in, latent, batch_size, info)
 
-    def _decide_mps(self, nom_in, latent, features, batch_size: int, info: dict) -> tuple[Tensor, dict]:
+    def _decide_mps(self, nom_in, latent, batch_size: int, info: dict) -> tuple[Tensor, dict]:
         cfg = self.config
         self.chunker.observe(nom_in)
         if self._queue is None or self._queue.shape[0] != batch_size:
@@ -222,7 +222,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             if not torch.isfinite(chunk_env).all():
                 raise ValueError("the nominal chunk contains NaN/inf")
             scores = chunk_max_failure_probability(
-                self.world_model.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
+                self.wm.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
                 cfg.action_stride, cfg.rollout_horizon,
             ).cpu()
             verdict = mps_verdict(scores, cfg.eps if cfg.enabled else 1.0)
@@ -236,7 +236,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
                 else:
                     reasons[b] = f"max_p_fail {float(verdict.max_p_fail[b]):.3f} >= eps {cfg.eps:.3f}"
         have = self._queue_len > 0
-        fallback, degraded = self._fallback(batch_size, features) if (~have).any() else (None, None)
+        fallback, degraded = self._fallback(batch_size, latent) if (~have).any() else (None, None)
         action = torch.empty(batch_size, self.action_dim)
         for b in range(batch_size):
             if have[b]:

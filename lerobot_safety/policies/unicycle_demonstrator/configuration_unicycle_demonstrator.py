@@ -9,7 +9,6 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_safety.envs.thermal_unicycle.demonstrator import DEMONSTRATOR_MODES
-
 from lerobot_safety.policies.untrained_config import UntrainedPolicyConfig
 
 

@@ -225,13 +225,18 @@ class ThermalUnicycleStudy:
 
     def _filter_shield(self, variant: str, folder: Path) -> Path:
         """Least-restrictive HJ filter around the "stay" nominal, as one self-contained shield folder."""
-        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
         from lerobot.configs import FeatureType, PolicyFeature
         from lerobot.policies.factory import make_pre_post_processors
+
+        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
         from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
-        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
         from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
-        from lerobot_safety.policies.unicycle_demonstrator.modeling_unicycle_demonstrator import UnicycleDemonstratorPolicy
+        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
+            UnicycleDemonstratorConfig,
+        )
+        from lerobot_safety.policies.unicycle_demonstrator.modeling_unicycle_demonstrator import (
+            UnicycleDemonstratorPolicy,
+        )
 
         nominal_dir = folder.parent / f"{folder.name}_nominal"
         if not nominal_dir.exists():
@@ -279,10 +284,9 @@ class ThermalUnicycleStudy:
 
     def stage_mps(self, tmp: Path) -> tuple[str, dict]:
         import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+        from lerobot_safety.evaluation import evaluate_policy
         from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
         from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
-
-        from lerobot_safety.evaluation import evaluate_policy
         from lerobot_safety.shields.calibrate import calibrate_shield
 
         p = self.profile

@@ -1,0 +1,105 @@
+"""The world-model protocol: the one interface the shields, the HJ filter, diagnostics and closed loop use.
+
+A latent world model is seen as a batched, deterministic-by-default latent system with a safety head.
+Everything is in the model's own units: observations as its LeRobot preprocessor leaves them (images in
+``[0, 1]`` as ``[..., C, H, W]``, ``state`` standardised) and actions *normalised* the way it was trained.
+A **latent** is a flat tensor ``[..., latent_dim]`` that is a complete state for imagination (for the RSSM
+``concat(h, z)``; for a token model its flattened history), so consumers batch, repeat, index and store
+latents like any tensor and never see a model's internal state type.
+
+Action convention (the datasets'): frame ``t`` holds ``o_t`` and the action ``a_t`` applied *after* it.
+
+=====================================  ===========================================================
+``filter(obs, actions)``               latents after each observation ``[B, T, D]`` (``a_{t-1}`` enters step t)
+``filter_step(latent, obs, prev)``     one online step; ``latent=None``: first step of an episode
+``imagine(latent, actions)``           open loop from ``[B, D]`` under ``[B, H, A]`` -> ``[B, H, D]`` (times t+1..t+H)
+``margin(latent)``                     failure margin ``l`` ``[...]``, unsafe iff ``l < 0``
+``failure_probability(latent, tau)``   ``sigmoid(-l / tau)`` (what MPS thresholds)
+``encode_modalities(obs)``             per input modality the encoder's embedding ``{m: [N, E_m]}`` (probes)
+``decode(latent, targets)``            reconstructions ``{m: [..., C, H, W] in [0, 1]}`` (plots)
+=====================================  ===========================================================
+
+Modality names map to dataset keys with :func:`modality_key` (``"rgb" -> observation.images.rgb``,
+``"state" -> observation.state``). ``frame_skip`` is the number of env steps per world-model step.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = ["STATE_MODALITY", "LatentWorldModel", "failure_probability", "modality_key"]
+
+STATE_MODALITY = "state"
+"""Name of the proprioceptive vector modality (``observation.state``)."""
+
+
+def modality_key(modality: str) -> str:
+    """Dataset key of a modality: ``"rgb" -> "observation.images.rgb"``, ``"state" -> "observation.state"``."""
+    return "observation.state" if modality == STATE_MODALITY else f"observation.images.{modality}"
+
+
+def failure_probability(margin: Tensor, temperature: float = 1.0) -> Tensor:
+    """``p_fail = sigmoid(-l / tau)``: 0.5 on the margin's zero level set, monotone decreasing in ``l``."""
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    return torch.sigmoid(-margin / temperature)
+
+
+class LatentWorldModel(ABC):
+    """See the module docstring. Implementations set the attributes below."""
+
+    input_modalities: tuple[str, ...]
+    reconstruction_targets: tuple[str, ...]
+    # every modality it touches -> its shape ((C, H, W) for images, (D,) for ``state``)
+    modality_shapes: Mapping[str, tuple[int, ...]]
+    action_dim: int
+    latent_dim: int
+    frame_skip: int = 1
+
+    @property
+    def image_inputs(self) -> tuple[str, ...]:
+        return tuple(m for m in self.input_modalities if m != STATE_MODALITY)
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device("cpu")
+
+    def observations(self, batch: Mapping[str, Tensor], modalities: Sequence[str] | None = None) -> dict[str, Tensor]:
+        """``{modality: batch[modality_key(modality)]}`` for the input modalities (or ``modalities``)."""
+        out = {}
+        for m in modalities or self.input_modalities:
+            key = modality_key(m)
+            if key not in batch:
+                raise KeyError(f"the batch has no {key} (modality {m!r}); it has {sorted(k for k in batch if k.startswith('observation'))}")
+            out[m] = batch[key]
+        return out
+
+    @abstractmethod
+    def filter(self, obs: Mapping[str, Tensor], actions: Tensor, is_first: Tensor | None = None) -> Tensor:
+        """Latents ``[B, T, D]`` of observation sequences ``{m: [B, T, ...]}`` under ``actions [B, T, A]``."""
+
+    @abstractmethod
+    def filter_step(self, latent: Tensor | None, obs: Mapping[str, Tensor], prev_action: Tensor | None) -> Tensor:
+        """``[B, D]`` after one more observation ``{m: [B, ...]}``; ``prev_action`` is the action since ``latent``."""
+
+    @abstractmethod
+    def imagine(self, latent: Tensor, actions: Tensor, sample: bool = False) -> Tensor:
+        """Open-loop latents ``[B, H, D]`` from ``latent [B, D]`` under ``actions [B, H, A]``."""
+
+    @abstractmethod
+    def margin(self, latent: Tensor) -> Tensor:
+        """Failure margin ``l(latent)`` of shape ``latent.shape[:-1]`` (unsafe iff ``< 0``)."""
+
+    def failure_probability(self, latent: Tensor, temperature: float = 1.0) -> Tensor:
+        return failure_probability(self.margin(latent), temperature)
+
+    @abstractmethod
+    def encode_modalities(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Per input modality the encoder's embedding ``{m: [N, E_m]}`` of single frames ``{m: [N, ...]}``."""
+
+    def decode(self, latent: Tensor, targets: Sequence[str] | None = None) -> dict[str, Tensor]:
+        raise NotImplementedError(f"{type(self).__name__} has no decoder")
