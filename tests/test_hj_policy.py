@@ -197,7 +197,7 @@ def test_select_action_keeps_a_latent_and_reset_clears_it(trained, monkeypatch, 
         assert policy.last_decision["intervened"] == [True]
         assert policy.last_decision["reason"] == ["fallback policy"]
         assert math.isfinite(policy.last_decision["q_value"][0])
-        latents.append(policy._latent.deter.clone())
+        latents.append(policy._latent.clone())
         obs, *_ = env.step(action[0].numpy())
     assert calls["encode_T"] == [1] * 5, "single frames only: no window is re-encoded"
     assert calls["observe"] == 0
@@ -205,7 +205,7 @@ def test_select_action_keeps_a_latent_and_reset_clears_it(trained, monkeypatch, 
     policy.reset()
     assert policy._latent is None and policy._prev_action is None and policy.last_decision is None
     policy.select_action(first_batch)
-    assert torch.allclose(policy._latent.deter, latents[0])
+    assert torch.allclose(policy._latent, latents[0])
     assert not torch.allclose(latents[4], latents[0])
     # fail closed: a NaN observation gives the safe default with a reason and forgets the latent
     bad = {k: (v.clone().fill_(float("nan")) if k.startswith("observation.images") else v)

@@ -55,13 +55,14 @@ def parse_options(items: list[str]) -> dict:
 
 
 def add_parsers(sub) -> None:
-    from lerobot_safety.registry import ENVS, get_env
+    import lerobot_safety.envs  # noqa: F401  (the built-in envs register at import)
+    from lerobot_safety.registry import ENVS
 
-    names = [get_env(n).name for n in ENVS] or ["thermal_unicycle"]
+    names = ENVS.names()
     demos = "; ".join(f"{n}: {', '.join(ENVS.get(n).demonstrators)} (default {ENVS.get(n).default_demonstrator})"
                       for n in names)
     rec = sub.add_parser("record", help="record a safety dataset from a simulated env")
-    rec.add_argument("--env", default=names[0], choices=names)
+    rec.add_argument("--env", default=names[0], help=f"a registered env: {', '.join(names)}")
     rec.add_argument("--episodes", type=int, required=True)
     rec.add_argument("--root", required=True, help="dataset folder to create")
     rec.add_argument("--seed", type=int, default=0)
