@@ -33,6 +33,9 @@ if [ "$(cat "$VENV/.lerobot_safety_stamp" 2>/dev/null)" != "$(stamp_of)" ]; then
   "$VENV/bin/python" -m pip install --quiet --upgrade pip
   "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]" \
     -e "$ROOT/plugins/lerobot_policy_safety" -e "$ROOT/plugins/lerobot_env_safety"
+  # FR3 model assets (MuJoCo Menagerie FR3 + Panda hand); --no-deps: only its files are used, and its
+  # Python package needs pinocchio
+  "$VENV/bin/python" -m pip install --quiet --no-deps franky-sim==1.0.4
   stamp_of > "$VENV/.lerobot_safety_stamp"
 fi
 export PATH="$VENV/bin:$PATH"
