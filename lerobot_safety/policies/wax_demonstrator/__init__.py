@@ -1,0 +1,1 @@
+"""The ``wax_demonstrator`` policy type (see its configuration / modeling / processor modules)."""
