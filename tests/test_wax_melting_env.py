@@ -181,6 +181,26 @@ def test_rgb_is_blind_to_temperature_until_the_wax_melts(env):
     assert 0 < diffs[0] < diffs[1] < diffs[2] and diffs[2] > 20, diffs
 
 
+def test_wrist_cameras_skipping_the_robot_meshes_changes_no_pixel(env):
+    """The wrist cameras skip the arm's visual meshes (a speed-up): the images must equal full renders."""
+    import mujoco
+
+    full = mujoco.MjvOption()
+    lift = WaxOperator("lift", seed=0, lift_step=0, lift_height=0.15)
+    obs = env.set_state(60.0)
+    for step in range(25):
+        if step % 8 == 0:
+            skipped_rgb, skipped_ids = env.sim.render_rgb(CAMERA, IMG), env.sim.render_geom_ids(CAMERA, IMG)
+            env.sim._options[CAMERA], saved = full, env.sim.option(CAMERA)
+            try:
+                np.testing.assert_array_equal(skipped_rgb, env.sim.render_rgb(CAMERA, IMG))
+                np.testing.assert_array_equal(skipped_ids, env.sim.render_geom_ids(CAMERA, IMG))
+            finally:
+                env.sim._options[CAMERA] = saved
+        obs = env.step(lift(obs["agent_pos"]) + np.array([0.3, -0.3, 0, 0, 0, 0.5, 0]))[0]
+    assert env.sim.option(CAMERA).geomgroup[2] == 0
+
+
 def test_melting_in_the_env_is_irreversible(env):
     env.set_state(75.0)
     melted = [info["melted"] for info in _run(env, WaxOperator("lift", seed=0, lift_step=20), 80, 75.0)]
@@ -214,6 +234,14 @@ def test_recorded_failure_labels_are_the_ir_rule_on_the_recorded_frames(tiny_wax
         assert frame["observation.environment_state"][0].item() == pytest.approx(ir_roi_mean(ir, roi), abs=1e-6)
     assert labels == rules
     assert any(labels) and not all(labels)  # both classes occur, so the equality is not trivial
+
+
+def test_dataset_card_is_filled_from_the_recording(tiny_wax_dataset):
+    from lerobot_safety.data.hub import render_dataset_card
+
+    card = render_dataset_card(tiny_wax_dataset, "me/wax-melting")
+    assert "# Wax Melting safety dataset (`me/wax-melting`)" in card and "$" not in card.split("## Citation")[0]
+    assert "| episodes | 2 |" in card and "--policy operator" in card and "observation.images.ir" in card
 
 
 # ---------------------------------------------------------------------------------------------- closed loop

@@ -11,7 +11,9 @@ Choices that make the simulation fast and well-behaved on a CPU:
 * **Rendering**: ``MUJOCO_GL=egl`` offscreen (set by the caller's environment); shadows, reflections,
   skybox and multi-sample anti-aliasing off; one :class:`mujoco.Renderer` per image size renders both
   RGB and segmentation images (the segmentation render is what an IR camera needs: each pixel's geom id,
-  which a task maps to a temperature with a per-geom colour table).
+  which a task maps to a temperature with a per-geom colour table). A camera may skip geom groups it
+  cannot see (:attr:`CameraMount.skip_groups`): a wrist camera that never sees the arm renders about twice
+  as fast without the arm's meshes.
 * **Physics**: ``control_hz`` control with ``substeps`` physics steps per control step
   (timestep ``1 / (control_hz * substeps)``); gravity compensation on every robot body (``gravcomp = 1``),
   so that the position servos track their targets without sag; ``implicitfast`` integration (the model's).
@@ -54,6 +56,9 @@ class CameraMount:
     quat: tuple[float, float, float, float]  # MuJoCo cameras look along their -z axis, image up = +y
     fovy: float = 60.0
     body: str = "hand"
+    # geom groups this camera skips: a pure speed-up for geometry it can never see (e.g. the arm's visual
+    # meshes, group 2, behind a wrist camera); a task must check that its images do not change
+    skip_groups: tuple[int, ...] = ()
 
 
 def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> tuple[float, float, float, float]:
@@ -143,7 +148,11 @@ class FR3Scene:
         self.joint_range = np.array([m.jnt_range[m.joint(j).id] for j in ARM_JOINTS])
         self.tcp_site = m.site("tcp").id
         self._renderers: dict[int, mujoco.Renderer] = {}
-        self._option = mujoco.MjvOption()
+        self._options: dict[str, mujoco.MjvOption] = {}
+        for cam in (*cameras, cfg.scene_camera):
+            self._options[cam.name] = option = mujoco.MjvOption()
+            for group in cam.skip_groups:
+                option.geomgroup[group] = 0
 
     # ------------------------------------------------------------------ state
     def reset(self, arm_qpos=HOME_QPOS, finger_opening: float = FINGER_MAX_OPENING) -> None:
@@ -196,17 +205,23 @@ class FR3Scene:
             self._renderers[size] = r
         return self._renderers[size]
 
+    def option(self, camera: str) -> mujoco.MjvOption:
+        """The visualisation options of a camera (its ``skip_groups`` hidden); a default for other cameras."""
+        if camera not in self._options:
+            self._options[camera] = mujoco.MjvOption()
+        return self._options[camera]
+
     def render_rgb(self, camera: str, size: int) -> np.ndarray:
         r = self.renderer(size)
         r.disable_segmentation_rendering()
-        r.update_scene(self.data, camera=camera, scene_option=self._option)
+        r.update_scene(self.data, camera=camera, scene_option=self.option(camera))
         return r.render()
 
     def render_geom_ids(self, camera: str, size: int) -> np.ndarray:
         """``[size, size]`` int32 geom id per pixel, ``-1`` where no geom is seen."""
         r = self.renderer(size)
         r.enable_segmentation_rendering()
-        r.update_scene(self.data, camera=camera, scene_option=self._option)
+        r.update_scene(self.data, camera=camera, scene_option=self.option(camera))
         seg = r.render()
         r.disable_segmentation_rendering()
         return np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1).astype(np.int32)

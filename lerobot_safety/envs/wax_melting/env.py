@@ -157,7 +157,9 @@ def _build_task(p: WaxSceneParams):
 def _camera(p: WaxSceneParams) -> CameraMount:
     # Above the pan centre, looking along the hand's +z (down into the pan): 180 degrees about the hand's x.
     z = TCP_OFFSET + p.grip_height - p.camera_height
-    return CameraMount(CAMERA, (p.pan_offset, 0.0, z), (0.0, 1.0, 0.0, 0.0), p.camera_fovy, "hand")
+    # It never sees the arm (behind and above it) nor the hand and fingers (outside its field of view): it
+    # skips the robot's visual meshes (group 2); tests check that this leaves the images unchanged.
+    return CameraMount(CAMERA, (p.pan_offset, 0.0, z), (0.0, 1.0, 0.0, 0.0), p.camera_fovy, "hand", skip_groups=(2,))
 
 
 class WaxMeltingGymEnv(gym.Env):
