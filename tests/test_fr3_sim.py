@@ -145,7 +145,8 @@ def test_rendering_sizes_and_segmentation(scene):
     assert scene.render_rgb("scene", 32).shape == (32, 32, 3)
 
 
-def test_divergence_raises_instead_of_silently_resetting(scene):
+def test_divergence_raises_instead_of_silently_resetting(scene, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
     scene.reset()
     scene.data.qvel[scene.arm_dof] = 1e12  # blows up the integrator
     with pytest.raises(SimulationDiverged, match="diverged"):
