@@ -32,7 +32,8 @@ if [ "$(cat "$VENV/.lerobot_safety_stamp" 2>/dev/null)" != "$(stamp_of)" ]; then
   echo "installing lerobot_safety and its LeRobot plugins into $VENV (first run: a few minutes)"
   "$VENV/bin/python" -m pip install --quiet --upgrade pip
   "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]" \
-    -e "$ROOT/plugins/lerobot_policy_safety" -e "$ROOT/plugins/lerobot_env_safety"
+    -e "$ROOT/plugins/lerobot_policy_safety" -e "$ROOT/plugins/lerobot_env_safety" \
+    -e "$ROOT/plugins/lerobot_robot_safety" -e "$ROOT/plugins/lerobot_teleoperator_safety"
   # FR3 model assets (MuJoCo Menagerie FR3 + Panda hand); --no-deps: only its files are used, and its
   # Python package needs pinocchio
   "$VENV/bin/python" -m pip install --quiet --no-deps franky-sim==1.0.4

@@ -277,3 +277,43 @@ def test_stock_lerobot_eval_runs_the_lift_operator(tmp_path):
     overall = json.loads((out_dir / "eval_info.json").read_text())["overall"]
     # lifted at step 5 from at most 55 C: 12 cm up within 40 steps, far below 72 C
     assert overall["n_episodes"] == 1 and overall["pc_success"] == 100.0
+
+
+# ---------------------------------------------------------------------------------------------- robot plugin
+def test_stock_record_drives_the_simulated_robot_with_the_scripted_teleoperator(tmp_path):
+    """LeRobot's own ``lerobot-record`` function records 2 real-time episodes of the simulated FR3 driven by the
+    scripted lift operator (in-process: importing the library registers the types, as the thin plugins
+    ``lerobot_robot_safety`` / ``lerobot_teleoperator_safety`` do for the console script)."""
+    from lerobot.configs.dataset import DatasetRecordConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.scripts.lerobot_record import RecordConfig, record
+
+    from lerobot_safety.robots.wax_melting_sim.config_wax_melting_sim import WaxMeltingSimConfig
+    from lerobot_safety.teleoperators.wax_scripted_teleop.config_wax_scripted_teleop import (
+        WaxScriptedTeleopConfig,
+    )
+
+    fps, seconds = 15, 1.0
+    cfg = RecordConfig(
+        robot=WaxMeltingSimConfig(id="sim_test", image_size=16, episode_steps=int(fps * seconds), seed=3,
+                                  init_distribution="closed_loop",  # pan on the plate: every episode lifts
+                                  calibration_dir=tmp_path / "calibration"),
+        teleop=WaxScriptedTeleopConfig(robot_id="sim_test", mode="lift", lift_step=0, lift_height=0.1,
+                                       calibration_dir=tmp_path / "calibration"),
+        dataset=DatasetRecordConfig(repo_id="local/wax_record", root=tmp_path / "ds", single_task="lift the pan",
+                                    fps=fps, episode_time_s=seconds, reset_time_s=0, num_episodes=2, video=False,
+                                    push_to_hub=False),
+        play_sounds=False,
+    )
+    record(cfg)
+    ds = LeRobotDataset("local/wax_record", root=tmp_path / "ds")
+    assert ds.num_episodes == 2 and ds.fps == fps and ds.meta.robot_type == "wax_melting_sim"
+    assert ds.features["observation.state"]["shape"] == (15,) and ds.features["action"]["shape"] == (7,)
+    assert ds.features["observation.images.ir"]["shape"] == (16, 16, 3)
+    z = ds.features["observation.state"]["names"].index("tcp_z")
+    for ep in range(2):
+        idx = [i for i in range(ds.num_frames) if int(ds[i]["episode_index"]) == ep]
+        assert len(idx) >= 5  # real-time loop: up to 15 frames, fewer on a loaded machine
+        first, last = ds[idx[0]], ds[idx[-1]]
+        assert last["observation.state"][z] > first["observation.state"][z] + 0.02  # it lifted
+        assert first["action"][2] > 0.5  # lift at full speed from the first frame

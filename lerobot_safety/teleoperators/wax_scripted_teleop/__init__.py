@@ -1,0 +1,1 @@
+"""The ``wax_scripted_teleop`` teleoperator type: the scripted Wax Melting operator for ``wax_melting_sim``."""
