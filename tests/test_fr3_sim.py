@@ -36,6 +36,14 @@ def test_assets_come_from_the_installed_package_without_importing_it():
     assert "franky_sim" not in sys.modules  # located with find_spec only (importing it needs pinocchio)
 
 
+def test_missing_asset_package_names_the_install_command(monkeypatch):
+    import importlib.util
+
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(ModuleNotFoundError, match=r"pip install --no-deps franky-sim==1\.0\.4"):
+        fr3_asset_dir()
+
+
 def test_decimation_merges_vertices_per_cell_and_keeps_the_shape():
     verts, faces = _grid_square(40)  # 1681 vertices, 3200 triangles, 0.025 spacing
     merged, tri = decimate(verts, faces, cell=0.1)
@@ -72,7 +80,7 @@ def _drive(scene: FR3Scene, ctl: EndEffectorController, action: np.ndarray, step
     [(0, 1.0, 8), (1, -1.0, 8), (2, 1.0, 10), (2, -0.5, 10)],
 )
 def test_controller_tracks_commanded_translation(scene, axis, value, steps):
-    """A constant command moves the TCP by steps * value * 0.01 m along that axis; error bound 5 mm."""
+    """A constant command moves the TCP by steps * value * 0.01 m along that axis; error bound 2 mm after settling."""
     scene.reset()
     ctl = EndEffectorController(scene)
     p0, r0 = scene.tcp_pose()
@@ -82,20 +90,20 @@ def test_controller_tracks_commanded_translation(scene, axis, value, steps):
     p1, r1 = scene.tcp_pose()
     expected = p0.copy()
     expected[axis] += steps * value * ctl.config.max_translation
-    assert np.linalg.norm(p1 - expected) < 0.005, (p1 - expected)
-    assert np.linalg.norm(_rotation_error(r0, r1)) < 0.02  # orientation held within 0.02 rad
+    assert np.linalg.norm(p1 - expected) < 0.002, (p1 - expected)
+    assert np.linalg.norm(_rotation_error(r0, r1)) < 0.01  # orientation held within 0.01 rad
 
 
 def test_controller_tracks_commanded_rotation(scene):
-    """10 steps of rz = 0.6 turn the TCP by 10 * 0.6 * 0.05 = 0.3 rad about world z; bounds 0.02 rad, 5 mm."""
+    """10 steps of rz = 0.6 turn the TCP by 10 * 0.6 * 0.05 = 0.3 rad about world z; bounds 0.01 rad, 2 mm."""
     scene.reset()
     ctl = EndEffectorController(scene)
     p0, r0 = scene.tcp_pose()
     _drive(scene, ctl, np.array([0, 0, 0, 0, 0, 0.6, 1.0]), 10)
     p1, r1 = scene.tcp_pose()
     expected = axis_angle_matrix(np.array([0.0, 0.0, 0.3])) @ r0
-    assert np.linalg.norm(_rotation_error(expected, r1)) < 0.02
-    assert np.linalg.norm(p1 - p0) < 0.005
+    assert np.linalg.norm(_rotation_error(expected, r1)) < 0.01
+    assert np.linalg.norm(p1 - p0) < 0.002
 
 
 def test_controller_respects_joint_limits_and_does_not_wind_up(scene):
