@@ -6,7 +6,7 @@ world model, given here as plain callables on flat latent feature tensors:
 * ``step_fn(z [B, D], a [B, A]) -> z' [B, D]``: one imagined latent step (prior / open-loop step of the
   world model). It is always called under ``torch.no_grad()`` and need not be differentiable; it may be
   stochastic (the trainer seeds the global torch RNG around each imagination call, see
-  :meth:`lerobot_safety.hj.ddpg.HJTrainer.imagine`).
+  :meth:`lerobot_safety.hj.trainer.HJTrainer.imagine`).
 * ``margin_fn(z [B, D]) -> l(z) [B]``: the failure margin, ``l(z) < 0`` iff ``z`` is unsafe.
 * action bounds ``action_low``/``action_high`` ``[A]``: the box the actor's ``tanh`` squashes into. The
   RSSM works in *normalised* action space, hence the default ``[-1, 1]``.

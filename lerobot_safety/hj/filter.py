@@ -35,6 +35,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from lerobot_safety.hj.checkpoint import load_hj_networks
 from lerobot_safety.hj.networks import HJNetworks
 
 __all__ = ["FilterDecision", "HJSafetyFilter", "Reason", "least_restrictive_filter"]
@@ -171,8 +172,7 @@ class HJSafetyFilter:
 
     @classmethod
     def from_file(cls, path: str | Path, device: str | torch.device = "cpu", **kwargs: Any) -> HJSafetyFilter:
-        """Load networks saved by :func:`~lerobot_safety.hj.ddpg.save_hj_networks` (strict) and wrap them."""
-        from lerobot_safety.hj.ddpg import load_hj_networks
+        """Load networks saved by :func:`~lerobot_safety.hj.checkpoint.save_hj_networks` (strict) and wrap them."""
 
         nets, _ = load_hj_networks(path, device)
         return cls(nets, **kwargs)

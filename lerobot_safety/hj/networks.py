@@ -5,7 +5,7 @@ of the deterministic and the stochastic state), with the paper's architecture: h
 ``[512, 512, 512]``, each ``Linear -> LayerNorm -> ReLU``, then a linear output layer.
 
 * :class:`SafetyCritic` ``Q(z, a) -> [B]``: the discounted safety value of taking ``a`` in ``z`` and acting
-  optimally afterwards; ``Q > 0`` means "safe" (see :mod:`lerobot_safety.hj.ddpg` for the equation).
+  optimally afterwards; ``Q > 0`` means "safe" (see :mod:`lerobot_safety.hj.losses` for the equation).
 * :class:`FallbackActor` ``pi(z) -> [B, A]``: the safest action, ``pi(z) ~ argmax_a Q(z, a)``, squashed by
   ``tanh`` into the box ``[action_low, action_high]``:
   ``pi(z) = low + (tanh(h(z)) + 1) / 2 * (high - low)``.

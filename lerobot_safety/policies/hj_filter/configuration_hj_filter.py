@@ -3,7 +3,7 @@
 ``hj_filter`` is trained by the stock ``lerobot-train`` *in the imagination of a frozen, pretrained world
 model* given by path (``--policy.world_model_path=PATH``, a ``safety_rssm`` folder)::
 
-    lerobot-train --config_path configs/thermal_unicycle/hj_filter_rgb_mm_cpu.json \
+    lerobot-train --config_path $(lerobot-safety configs thermal_unicycle/hj_filter_cpu) \
         --policy.world_model_path=outputs/train/rssm_rgb_mm/checkpoints/last/pretrained_model \
         --dataset.root=outputs/datasets/thermal_unicycle_32
 
@@ -32,13 +32,20 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
+from lerobot_safety.hj.config import HJConfig, HJValueParams
+
 WORLD_MODEL_DIR = "world_model"
 
 
 @PreTrainedConfig.register_subclass("hj_filter")
 @dataclass
-class HJFilterConfig(PreTrainedConfig):
-    """Hyper-parameters of the latent HJ filter (defaults: paper profile)."""
+class HJFilterConfig(PreTrainedConfig, HJValueParams):
+    """Hyper-parameters of the latent HJ filter (defaults: paper profile).
+
+    The safety-value and DDPG fields (``margin_lambda``, ``gamma``, ``horizon``, ``bootstrap_at_horizon``,
+    network widths, learning rates, ``weight_decay``, ``replay_capacity``, exploration, ``tau``) are
+    inherited from :class:`lerobot_safety.hj.config.HJValueParams`, where they are declared once.
+    """
 
     # ---- the frozen world model (a pretrained safety_rssm folder; relative paths are resolved against the
     # folder this config was loaded from, so a saved hj_filter refers to its own copy "world_model")
@@ -49,27 +56,11 @@ class HJFilterConfig(PreTrainedConfig):
     rollouts_per_segment: int = 8  # imagined rollouts per start state (different exploration noise)
     imagine_every: int = 1  # imagination batch every N training steps (a DDPG update every step)
 
-    # ---- safety value (see lerobot_safety.hj.ddpg)
-    margin_lambda: float = 0.1  # r = tanh(lambda * l(z))
-    gamma: float = 0.9999
-    horizon: int = 16
-    bootstrap_at_horizon: bool = True  # truncation (bootstrap from Q_target) rather than termination
     sample_imagination: bool = True  # sample the world model's stochastic prior while imagining
 
-    # ---- networks
-    critic_hidden_dims: list[int] = field(default_factory=lambda: [512, 512, 512])
-    actor_hidden_dims: list[int] = field(default_factory=lambda: [512, 512, 512])
-
-    # ---- DDPG
-    critic_lr: float = 1e-3
-    actor_lr: float = 1e-4
-    weight_decay: float = 1e-2
-    replay_capacity: int = 40_000
-    hj_batch_size: int = 512
-    exploration_std: float = 0.2
-    random_action_prob: float = 0.1
-    tau: float = 0.005
-    grad_clip_norm: float = 1000.0
+    # ---- DDPG (the rest: HJValueParams)
+    hj_batch_size: int = 512  # replayed transitions per gradient step (HJConfig.batch_size)
+    grad_clip_norm: float = 1000.0  # lerobot-train's clipping of the summed critic + actor gradient
     hj_seed: int = 0
 
     # ---- deployment (select_action is the fallback actor; q_eps is the least-restrictive threshold a
@@ -90,16 +81,11 @@ class HJFilterConfig(PreTrainedConfig):
         self.critic_hidden_dims = [int(h) for h in self.critic_hidden_dims]
         self.actor_hidden_dims = [int(h) for h in self.actor_hidden_dims]
         checks = {
+            **self.value_param_checks(self.hj_batch_size),
             "segment_len >= 1": self.segment_len >= 1,
             "rollouts_per_segment >= 1": self.rollouts_per_segment >= 1,
             "imagine_every >= 1": self.imagine_every >= 1,
-            "horizon >= 1": self.horizon >= 1,
-            "0 < gamma < 1": 0.0 < self.gamma < 1.0,
-            "margin_lambda > 0": self.margin_lambda > 0,
             "hj_batch_size >= 1": self.hj_batch_size >= 1,
-            "replay_capacity >= hj_batch_size": self.replay_capacity >= self.hj_batch_size,
-            "critic_lr > 0 and actor_lr > 0": self.critic_lr > 0 and self.actor_lr > 0,
-            "0 < tau <= 1": 0.0 < self.tau <= 1.0,
         }
         failed = [name for name, ok in checks.items() if not ok]
         if failed:
@@ -111,18 +97,11 @@ class HJFilterConfig(PreTrainedConfig):
                 "hj_filter needs a frozen pretrained world model: pass --policy.world_model_path=<safety_rssm folder>"
             )
 
-    def hj_config(self):
+    def hj_config(self) -> HJConfig:
         """The equivalent :class:`lerobot_safety.hj.HJConfig` (imagination, replay, exploration)."""
-        from lerobot_safety.hj import HJConfig
-
         return HJConfig(
-            margin_lambda=self.margin_lambda, gamma=self.gamma,
-            critic_hidden_dims=tuple(self.critic_hidden_dims), actor_hidden_dims=tuple(self.actor_hidden_dims),
-            critic_lr=self.critic_lr, actor_lr=self.actor_lr, weight_decay=self.weight_decay,
-            replay_capacity=self.replay_capacity, batch_size=self.hj_batch_size, horizon=self.horizon,
-            num_rollouts=1, updates_per_iteration=1, iterations=0, exploration_std=self.exploration_std,
-            random_action_prob=self.random_action_prob, tau=self.tau,
-            bootstrap_at_horizon=self.bootstrap_at_horizon, seed=self.hj_seed, device=self.device or "cpu",
+            **self.value_params(), batch_size=self.hj_batch_size, num_rollouts=1, updates_per_iteration=1,
+            iterations=0, seed=self.hj_seed, device=self.device or "cpu",
         )
 
     @property

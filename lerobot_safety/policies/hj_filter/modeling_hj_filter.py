@@ -28,7 +28,7 @@ Margin and horizon, explicitly: the reward is ``r = tanh(margin_lambda * l(z))``
 margin head ``l``; a transition ``(z, a, z')`` is backed up with the margin **of its start state z**,
 ``y = (1 - gamma) r(z) + gamma min(r(z), Q_target(z', pi_target(z')))``. At the imagination horizon the
 rollout is *truncated*, not terminated: the last transition bootstraps from ``Q_target(z', .)`` like every
-other one (``bootstrap_at_horizon=True``; ``False`` uses ``r(z')`` instead, see :mod:`lerobot_safety.hj.ddpg`).
+other one (``bootstrap_at_horizon=True``; ``False`` uses ``r(z')`` instead, see :mod:`lerobot_safety.hj.losses`).
 
 Action space: the critic and actor work in the world model's **normalised** action space. The actor's
 box is the dataset's action range ``[min, max]`` (from the world model's action statistics) mapped
