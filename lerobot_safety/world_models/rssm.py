@@ -57,8 +57,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import NamedTuple
+from dataclasses import dataclass, field, fields
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -70,6 +70,7 @@ __all__ = [
     "STATE_MODALITY",
     "LatentState",
     "RSSMConfig",
+    "RSSMHyperParams",
     "RSSMLossOutput",
     "conv_norm",
     "diag_gaussian_kl",
@@ -95,23 +96,21 @@ always loads with the norm its config names."""
 
 
 # --------------------------------------------------------------------------------------------- config
-@dataclass(frozen=True)
-class RSSMConfig:
-    """Architecture and loss hyper-parameters of :class:`RSSM`.
+@dataclass
+class RSSMHyperParams:
+    """Architecture and loss hyper-parameters of :class:`RSSM` (defaults: the paper profile of METHOD.md).
 
-    ``image_shapes`` maps every image modality the model touches (inputs and reconstruction targets) to
-    its ``(C, H, W)``; ``vector_dims`` does the same for vector modalities (e.g. ``{"state": 4}``).
-    ``input_modalities`` and ``reconstruction_targets`` name keys of either dict.
+    Declared once, here: :class:`RSSMConfig` and the LeRobot policy config ``SafetyRSSMConfig`` both
+    inherit these fields (so ``--policy.<field>`` of ``lerobot-train`` sets them). See the module
+    docstring for their meaning.
     """
 
-    action_dim: int
-    image_shapes: Mapping[str, tuple[int, int, int]] = field(default_factory=dict)
-    vector_dims: Mapping[str, int] = field(default_factory=dict)
-    input_modalities: tuple[str, ...] = ("rgb",)
-    reconstruction_targets: tuple[str, ...] = ("rgb",)
     # encoder / decoder
     cnn_depth: int = 32
-    cnn_multipliers: tuple[int, ...] = (1, 2, 4, 8)
+    cnn_multipliers: list[int] = field(default_factory=lambda: [1, 2, 4, 8])
+    # "channel" (DreamerV3's per-pixel LayerNorm) or "group" (LayerNorm over each whole map): the shipped
+    # configs use "group", which keeps the IR brightness of the small vehicle and learned the heat cue much
+    # faster in our runs; "channel" stays the default so that older configs keep their meaning.
     cnn_norm: str = "channel"
     mlp_layers: int = 5
     mlp_units: int = 512
@@ -123,24 +122,62 @@ class RSSMConfig:
     init_std: float = 0.2
     # failure margin head (2 layers: Linear-LN-SiLU-Linear)
     margin_units: int = 512
-    margin_delta: float = 1.0
     # what the margin head reads: "features" = concat(deter, stoch) (DreamerV3 heads), or "stoch" = the
     # stochastic state alone, where each observation enters the latent. See MARGIN_INPUTS.
     margin_input: str = "features"
-    # loss weights (DreamerV3: dyn 0.5, rep 0.1, free bits 1 nat)
+    # loss (DreamerV3: dyn 0.5, rep 0.1, free bits 1 nat)
+    margin_delta: float = 1.0
     free_nats: float = 1.0
     kl_dyn_scale: float = 0.5
     kl_rep_scale: float = 0.1
     recon_scale: float = 1.0
     margin_scale: float = 1.0
+
+    def hyper_params(self) -> dict[str, Any]:
+        """The fields of :class:`RSSMHyperParams` of this config (e.g. to build an :class:`RSSMConfig`)."""
+        return {f.name: getattr(self, f.name) for f in fields(RSSMHyperParams)}
+
+    def check_hyper_params(self) -> None:
+        """Raise ``ValueError`` naming the first invalid hyper-parameter."""
+        for name, value in (("deter", self.deter), ("stoch", self.stoch), ("hidden", self.hidden),
+                            ("cnn_depth", self.cnn_depth), ("margin_units", self.margin_units)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if self.mlp_layers < 0 or self.mlp_units < 1:
+            raise ValueError(f"mlp_layers must be >= 0 and mlp_units >= 1, got {self.mlp_layers}, {self.mlp_units}")
+        if self.cnn_norm not in CNN_NORMS:
+            raise ValueError(f"cnn_norm must be one of {CNN_NORMS}, got {self.cnn_norm!r}")
+        if self.margin_input not in MARGIN_INPUTS:
+            raise ValueError(f"margin_input must be one of {MARGIN_INPUTS}, got {self.margin_input!r}")
+        if not self.cnn_multipliers or min(self.cnn_multipliers) < 1:
+            raise ValueError(f"cnn_multipliers must be positive, got {self.cnn_multipliers}")
+        if self.min_std <= 0 or self.init_std <= self.min_std or self.free_nats < 0 or self.margin_delta < 0:
+            raise ValueError("need 0 < min_std < init_std and free_nats, margin_delta >= 0")
+
+
+@dataclass
+class RSSMConfig(RSSMHyperParams):
+    """:class:`RSSMHyperParams` plus the shapes of one model (``cnn_multipliers`` is stored as a tuple).
+
+    ``image_shapes`` maps every image modality the model touches (inputs and reconstruction targets) to
+    its ``(C, H, W)``; ``vector_dims`` does the same for vector modalities (e.g. ``{"state": 4}``).
+    ``input_modalities`` and ``reconstruction_targets`` name keys of either dict.
+    """
+
+    action_dim: int = field(kw_only=True)
+    image_shapes: Mapping[str, tuple[int, int, int]] = field(default_factory=dict)
+    vector_dims: Mapping[str, int] = field(default_factory=dict)
+    input_modalities: tuple[str, ...] = ("rgb",)
+    reconstruction_targets: tuple[str, ...] = ("rgb",)
+    # CPU memory layout of the CNN inputs (a speed choice, not a hyper-parameter of the model)
     channels_last: bool = True
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "image_shapes", {k: tuple(int(s) for s in v) for k, v in self.image_shapes.items()})
-        object.__setattr__(self, "vector_dims", {k: int(v) for k, v in self.vector_dims.items()})
-        object.__setattr__(self, "input_modalities", tuple(self.input_modalities))
-        object.__setattr__(self, "reconstruction_targets", tuple(self.reconstruction_targets))
-        object.__setattr__(self, "cnn_multipliers", tuple(int(m) for m in self.cnn_multipliers))
+        self.image_shapes = {k: tuple(int(s) for s in v) for k, v in self.image_shapes.items()}
+        self.vector_dims = {k: int(v) for k, v in self.vector_dims.items()}
+        self.input_modalities = tuple(self.input_modalities)
+        self.reconstruction_targets = tuple(self.reconstruction_targets)
+        self.cnn_multipliers = tuple(int(m) for m in self.cnn_multipliers)
         known = set(self.image_shapes) | set(self.vector_dims)
         overlap = set(self.image_shapes) & set(self.vector_dims)
         if overlap:
@@ -160,20 +197,7 @@ class RSSMConfig:
                     )
         if self.action_dim < 1:
             raise ValueError(f"action_dim must be >= 1, got {self.action_dim}")
-        for name, value in (("deter", self.deter), ("stoch", self.stoch), ("hidden", self.hidden),
-                            ("cnn_depth", self.cnn_depth), ("margin_units", self.margin_units)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
-        if self.mlp_layers < 0 or self.mlp_units < 1:
-            raise ValueError(f"mlp_layers must be >= 0 and mlp_units >= 1, got {self.mlp_layers}, {self.mlp_units}")
-        if self.cnn_norm not in CNN_NORMS:
-            raise ValueError(f"cnn_norm must be one of {CNN_NORMS}, got {self.cnn_norm!r}")
-        if self.margin_input not in MARGIN_INPUTS:
-            raise ValueError(f"margin_input must be one of {MARGIN_INPUTS}, got {self.margin_input!r}")
-        if not self.cnn_multipliers or min(self.cnn_multipliers) < 1:
-            raise ValueError(f"cnn_multipliers must be positive, got {self.cnn_multipliers}")
-        if self.min_std <= 0 or self.init_std <= self.min_std or self.free_nats < 0 or self.margin_delta < 0:
-            raise ValueError("need 0 < min_std < init_std and free_nats, margin_delta >= 0")
+        self.check_hyper_params()
         stride = 2 ** len(self.cnn_multipliers)
         for name, (c, h, w) in self.image_shapes.items():
             if c < 1 or h % stride or w % stride:

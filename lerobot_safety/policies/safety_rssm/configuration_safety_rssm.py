@@ -35,9 +35,9 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-STATE_MODALITY = "state"
+from lerobot_safety.world_models.rssm import STATE_MODALITY, RSSMHyperParams
+
 IMAGE_NORMALIZATIONS = ("fixed", "dataset_stats")
-CNN_NORMS = ("channel", "group")
 
 
 def modality_key(modality: str) -> str:
@@ -47,13 +47,15 @@ def modality_key(modality: str) -> str:
 
 @PreTrainedConfig.register_subclass("safety_rssm")
 @dataclass
-class SafetyRSSMConfig(PreTrainedConfig):
+class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
     """Hyper-parameters of the RSSM world model (defaults: the paper profile of METHOD.md).
 
-    Sizes: ``cnn_depth`` (channels ``cnn_depth * cnn_multipliers``, one stride-2 conv per multiplier),
-    ``mlp_layers`` x ``mlp_units`` after each CNN and in vector encoders/decoders, GRU ``deter``,
-    Gaussian ``stoch``, ``hidden`` width of the prior / posterior / GRU-input layers, ``margin_units`` of
-    the 2-layer margin head. Loss: see :mod:`lerobot_safety.world_models.rssm`.
+    The architecture and loss fields are inherited from
+    :class:`~lerobot_safety.world_models.rssm.RSSMHyperParams` (declared there once, set here as
+    ``--policy.<field>``). Sizes: ``cnn_depth`` (channels ``cnn_depth * cnn_multipliers``, one stride-2 conv
+    per multiplier), ``mlp_layers`` x ``mlp_units`` after each CNN and in vector encoders/decoders, GRU
+    ``deter``, Gaussian ``stoch``, ``hidden`` width of the prior / posterior / GRU-input layers,
+    ``margin_units`` of the 2-layer margin head. Loss: see :mod:`lerobot_safety.world_models.rssm`.
 
     ``margin_scale`` weighs the hinge loss against the reconstruction (summed over pixels, as in
     DreamerV3). The paper profile keeps 1; the short CPU profiles use 100, without which the margin head
@@ -88,32 +90,6 @@ class SafetyRSSMConfig(PreTrainedConfig):
     split_seed: int = 0
     val_episodes: list[int] | None = None
 
-    # ---- architecture
-    cnn_depth: int = 32
-    cnn_multipliers: list[int] = field(default_factory=lambda: [1, 2, 4, 8])
-    # "channel" (DreamerV3's per-pixel LayerNorm) or "group" (LayerNorm over each whole map): the shipped
-    # configs use "group", which keeps the IR brightness of the small vehicle and learned the heat cue much
-    # faster in our runs; "channel" stays the default so that older configs keep their meaning.
-    cnn_norm: str = "channel"
-    mlp_layers: int = 5
-    mlp_units: int = 512
-    deter: int = 512
-    stoch: int = 32
-    hidden: int = 512
-    min_std: float = 0.1
-    init_std: float = 0.2
-    margin_units: int = 512
-    # "features" (concat(deter, stoch)) or "stoch" (z alone; the CPU profiles): see rssm.MARGIN_INPUTS
-    margin_input: str = "features"
-
-    # ---- loss
-    margin_delta: float = 1.0
-    free_nats: float = 1.0
-    kl_dyn_scale: float = 0.5
-    kl_rep_scale: float = 0.1
-    recon_scale: float = 1.0
-    margin_scale: float = 1.0
-
     # ---- optimisation (Adam; the margin head has its own learning rate)
     optimizer_lr: float = 1e-4
     margin_lr: float = 5e-4
@@ -126,6 +102,7 @@ class SafetyRSSMConfig(PreTrainedConfig):
         super().__post_init__()
         self.input_modalities = list(self.input_modalities)
         self.reconstruction_targets = list(self.reconstruction_targets)
+        self.cnn_multipliers = list(self.cnn_multipliers)
         if self.seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {self.seq_len}")
         if STATE_MODALITY in self.input_modalities:
@@ -138,8 +115,7 @@ class SafetyRSSMConfig(PreTrainedConfig):
                            ("reconstruction_targets", self.reconstruction_targets)):
             if len(set(mods)) != len(mods):
                 raise ValueError(f"{name} repeats a modality: {mods}")
-        if self.cnn_norm not in CNN_NORMS:
-            raise ValueError(f"cnn_norm must be one of {CNN_NORMS}, got {self.cnn_norm!r}")
+        self.check_hyper_params()
         if self.image_normalization not in IMAGE_NORMALIZATIONS:
             raise ValueError(f"image_normalization must be one of {IMAGE_NORMALIZATIONS}, got {self.image_normalization!r}")
         if not 0.0 <= self.val_fraction < 1.0:

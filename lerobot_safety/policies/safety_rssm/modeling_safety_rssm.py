@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextvars
 import logging
 from collections.abc import Mapping
-from dataclasses import fields
 from typing import Any
 
 import torch
@@ -54,18 +53,13 @@ def rssm_config_from_policy_config(config: SafetyRSSMConfig) -> RSSMConfig:
     action = config.output_features.get(ACTION) if config.output_features else None
     if action is None:
         raise ValueError(f"the policy config has no `{ACTION}` output feature (is the dataset a safety dataset?)")
-    # Every other architecture / loss field of RSSMConfig has a same-named field in SafetyRSSMConfig
-    # (channels_last is a CPU memory-layout choice the RSSM keeps at its default).
-    derived = {"action_dim", "image_shapes", "vector_dims", "input_modalities", "reconstruction_targets",
-               "channels_last"}
-    shared = {f.name: getattr(config, f.name) for f in fields(RSSMConfig) if f.name not in derived}
     return RSSMConfig(
         action_dim=int(action.shape[0]),
         image_shapes=image_shapes,
         vector_dims=vector_dims,
         input_modalities=tuple(config.model_input_modalities),
         reconstruction_targets=tuple(config.reconstruction_targets),
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in shared.items()},
+        **config.hyper_params(),
     )
 
 
