@@ -5,7 +5,7 @@ DreamerV3-style PyTorch implementation of the same sizes, written below.
 Measures, side by side:
 
 * training throughput: sequences/s of one full optimisation step (forward, backward, Adam) on
-  ``[B, T]`` windows of the CPU profile (``configs/thermal_unicycle/rssm_<variant>_cpu.json``);
+  ``[B, T]`` windows of the CPU profile (the shipped ``thermal_unicycle/rssm_<variant>_cpu`` config);
 * imagination throughput: latent steps/s of an open-loop prior rollout at batch 512 (horizon 16), no grad.
 
 The baseline is what a direct port of DreamerV3 looks like: the encoder and every decoder are called once
@@ -20,7 +20,6 @@ Measurements alternate baseline / optimised runs and report medians, so backgrou
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from collections.abc import Callable
@@ -30,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_safety.reproduce.configs import config_path, resolve_train_config
 from lerobot_safety.world_models.rssm import RSSM, RSSMConfig, conv_norm, diag_gaussian_kl, hinge_margin_loss
 
 REPO = Path(__file__).resolve().parents[1]
@@ -130,22 +130,19 @@ class BaselineRSSM(nn.Module):
 
 # ----------------------------------------------------------------------------------- measurement
 def cpu_profile_config(variant: str) -> tuple[RSSMConfig, int, int]:
-    """The RSSM sizes, batch size and sequence length of ``configs/thermal_unicycle/rssm_<variant>_cpu.json``."""
-    path = REPO / "configs" / "thermal_unicycle" / f"rssm_{variant}_cpu.json"
-    cfg = json.loads(path.read_text())
-    pol = cfg["policy"]
-    size = pol["image_size"]
-    modalities = dict.fromkeys(pol["input_modalities"] + pol["reconstruction_targets"])
+    """The RSSM, batch size and sequence length of the shipped ``thermal_unicycle/rssm_<variant>_cpu`` config."""
+    cfg = resolve_train_config(config_path(f"thermal_unicycle/rssm_{variant}_cpu"))
+    pol = cfg.policy
+    size = pol.image_size
+    modalities = dict.fromkeys(pol.input_modalities + pol.reconstruction_targets)
     rssm = RSSMConfig(
         action_dim=2,
         image_shapes={m: (3, size, size) for m in modalities},
-        input_modalities=tuple(pol["input_modalities"]),
-        reconstruction_targets=tuple(pol["reconstruction_targets"]),
-        **{k: (tuple(pol[k]) if isinstance(pol[k], list) else pol[k])
-           for k in ("cnn_depth", "cnn_multipliers", "cnn_norm", "mlp_layers", "mlp_units", "deter", "stoch",
-                     "hidden", "margin_units") if k in pol},
+        input_modalities=tuple(pol.input_modalities),
+        reconstruction_targets=tuple(pol.reconstruction_targets),
+        **pol.hyper_params(),
     )
-    return rssm, int(cfg["batch_size"]), int(pol["seq_len"])
+    return rssm, int(cfg.batch_size), int(pol.seq_len)
 
 
 def _time(fn: Callable[[], None], iters: int) -> float:

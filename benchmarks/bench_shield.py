@@ -13,17 +13,14 @@ cost does not depend on the values). Reports (target: shield decision < 5 ms):
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
+from lerobot_safety.reproduce.configs import config_path, resolve_train_config
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
 from lerobot_safety.world_models.rssm import RSSM, RSSMConfig
-
-CONFIGS = Path(__file__).resolve().parents[1] / "lerobot_safety/reproduce/studies/thermal_unicycle/configs"
 
 
 def timed(fn, repeats: int) -> float:
@@ -37,26 +34,22 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(samples) * 1e3
 
 
-def build_rssm() -> RSSM:
-    p = json.loads((CONFIGS / "rssm_mm_cpu.json").read_text())["policy"]
-    s = p["image_size"]
+def build_rssm() -> tuple[RSSM, int]:
+    p = resolve_train_config(config_path("thermal_unicycle/rssm_mm_cpu")).policy
+    s = p.image_size
     return RSSM(RSSMConfig(
-        action_dim=2, image_shapes={m: (3, s, s) for m in p["reconstruction_targets"]}, vector_dims={},
-        input_modalities=tuple(p["input_modalities"]), reconstruction_targets=tuple(p["reconstruction_targets"]),
-        cnn_depth=p["cnn_depth"], cnn_multipliers=tuple(p["cnn_multipliers"]), mlp_layers=p["mlp_layers"],
-        mlp_units=p["mlp_units"], deter=p["deter"], stoch=p["stoch"], hidden=p["hidden"], margin_units=p["margin_units"],
+        action_dim=2, image_shapes={m: (3, s, s) for m in p.reconstruction_targets}, vector_dims={},
+        input_modalities=tuple(p.input_modalities), reconstruction_targets=tuple(p.reconstruction_targets),
+        **p.hyper_params(),
     )).eval(), s
 
 
 def build_diffusion(image_size: int):
-    import draccus
     from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-    raw = json.loads((CONFIGS / "diffusion_nominal_cpu.json").read_text())["policy"]
-    raw["input_features"]["observation.images.rgb"]["shape"] = [3, image_size, image_size]
-    cfg = draccus.decode(PreTrainedConfig, raw)
+    cfg = resolve_train_config(config_path("thermal_unicycle/diffusion_nominal_cpu")).policy
+    cfg.input_features["observation.images.rgb"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size))
     cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))}
     return DiffusionPolicy(cfg).eval()
 

@@ -1,7 +1,7 @@
 """End to end: the ``safety_rssm`` world model trained by the STOCK ``lerobot-train`` on a recorded Thermal
 Unicycle dataset, evaluated from its checkpoints on the held-out validation episodes, then resumed.
 
-The run uses the shipped CPU config ``configs/thermal_unicycle/rssm_mm_cpu.json`` with command-line
+The run uses the shipped CPU config ``thermal_unicycle/rssm_mm_cpu`` with command-line
 overrides that shrink it to test size (tiny widths, windows of 2 frames, 64 windows per batch: the hinge
 loss's class means need many trajectories per batch to give a useful signal early in training).
 """
@@ -18,11 +18,13 @@ import pytest
 import torch
 from conftest import REPO_ROOT, UNICYCLE_32_EPISODES, cli, cli_env
 
+from lerobot_safety.reproduce.configs import config_path
+
 pytestmark = pytest.mark.slow
 
 EPISODES = UNICYCLE_32_EPISODES
 STEPS, RESUME_STEPS, SAVE_FREQ = 120, 124, 20
-CONFIG = REPO_ROOT / "configs" / "thermal_unicycle" / "rssm_mm_cpu.json"
+CONFIG = config_path("thermal_unicycle/rssm_mm_cpu")
 TINY = [
     "--policy.cnn_depth=8", "--policy.cnn_multipliers=[1,2,4]", "--policy.mlp_layers=1", "--policy.mlp_units=64",
     "--policy.deter=64", "--policy.stoch=8", "--policy.hidden=64", "--policy.margin_units=32",
@@ -76,6 +78,7 @@ def evaluate(model_dir: Path, data: dict[str, torch.Tensor], episode: torch.Tens
     """Independent evaluation: cut every episode into consecutive seq_len windows, filter them with the
     checkpoint's RSSM (after its saved preprocessor) and compare sign(l) with the labels on every frame."""
     from lerobot.policies.factory import make_pre_post_processors
+
     from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import SafetyRSSMPolicy
 
     policy = SafetyRSSMPolicy.from_pretrained(model_dir)

@@ -45,7 +45,7 @@ def add_parsers(sub) -> None:
     sh.add_argument("--nominal", required=True, help="pretrained nominal LeRobot policy folder")
     sh.add_argument("--world-model", required=True, help="pretrained safety_rssm folder")
     sh.add_argument("--hj", default=None, help="trained HJ filter (hj.safetensors) for least_restrictive / hj fallback")
-    sh.add_argument("--config", default=None, help="JSON of shield settings, e.g. configs/thermal_unicycle/shield_mps_cpu.json")
+    sh.add_argument("--config", default=None, help="JSON of shield settings, e.g. $(lerobot-safety configs thermal_unicycle/shield_mps_cpu)")
     sh.add_argument("--mode", default=None, choices=["mps", "least_restrictive"], help="default mps")
     sh.add_argument("--fallback", default=None, choices=["zero", "hold", "hj"], help="default zero")
     sh.add_argument("--eps", type=float, default=None, help="MPS threshold on max_k p_fail (calibrate it!)")

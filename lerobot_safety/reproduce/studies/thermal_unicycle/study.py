@@ -25,7 +25,7 @@ import os
 import shutil
 import time
 from copy import deepcopy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -39,60 +39,57 @@ VARIANT_NAMES = {"rgb": "RGB", "mm": "MM", "rgb_mm": "RGB-MM"}  # RGB-only, RGB+
 
 @dataclass
 class Profile:
-    """Sizes of one run. ``*_overrides`` are extra ``lerobot-train`` arguments (``policy.x`` keys)."""
+    """Sizes of one run (defaults: the ``cpu`` profile). ``*_overrides`` are extra ``lerobot-train`` arguments
+    (``policy.x`` keys) on top of the shipped ``configs/<name>_<wm_profile>.json`` the stages start from."""
 
     name: str
-    image_size: int
-    episodes: int
-    heldout_fraction: float
-    wm_profile: str  # which configs/*_<profile>.json to start from
-    wm_steps: int
-    hj_steps: int
-    closed_loop_episodes: int
-    episode_length: int
-    probe_seeds: int
-    rollout_max_windows: int
-    demo_episodes: int
-    nominal_steps: int
-    calibration_alpha: float
-    calibration_episodes: int
-    heldout_calibration_episodes: int
-    shield_eval_episodes: int
+    image_size: int = 32
+    episodes: int = 400
+    heldout_fraction: float = 0.3
+    wm_profile: str = "cpu"  # which configs/*_<profile>.json every stage starts from
+    wm_steps: int = 600
+    hj_steps: int = 1200
+    closed_loop_episodes: int = 20
+    episode_length: int = 200
+    probe_seeds: int = 5
+    rollout_max_windows: int = 2000
+    demo_episodes: int = 40
+    nominal_steps: int = 600
+    calibration_alpha: float = 0.12
+    calibration_episodes: int = 10
+    heldout_calibration_episodes: int = 10
+    shield_eval_episodes: int = 10
     batch_size: int = 4
     wm_overrides: dict[str, Any] = field(default_factory=dict)
     hj_overrides: dict[str, Any] = field(default_factory=dict)
     nominal_overrides: dict[str, Any] = field(default_factory=dict)
 
 
+# lerobot-train settings of every training of the tiny profile
+_TINY_TRAIN = {"batch_size": 4, "save_freq": 1000, "log_freq": 10, "num_workers": 0}
+
 PROFILES: dict[str, Profile] = {
-    "cpu": Profile(
-        name="cpu", image_size=32, episodes=400, heldout_fraction=0.3, wm_profile="cpu", wm_steps=600,
-        hj_steps=1200, closed_loop_episodes=20, episode_length=200, probe_seeds=5, rollout_max_windows=2000,
-        demo_episodes=40, nominal_steps=600, calibration_alpha=0.12, calibration_episodes=10,
-        heldout_calibration_episodes=10, shield_eval_episodes=10,
-    ),
+    "cpu": Profile(name="cpu"),
     "paper": Profile(
         name="paper", image_size=128, episodes=4000, heldout_fraction=0.2, wm_profile="paper", wm_steps=20000,
-        hj_steps=600000, closed_loop_episodes=100, episode_length=200, probe_seeds=10, rollout_max_windows=20000,
-        demo_episodes=500, nominal_steps=100000, calibration_alpha=0.12, calibration_episodes=50,
-        heldout_calibration_episodes=100, shield_eval_episodes=100, batch_size=10,
+        hj_steps=600000, closed_loop_episodes=100, probe_seeds=10, rollout_max_windows=20000, demo_episodes=500,
+        nominal_steps=100000, calibration_episodes=50, heldout_calibration_episodes=100, shield_eval_episodes=100,
+        batch_size=10,
     ),
     # A few minutes on 2 cores: used by the test suite to exercise every stage.
     "tiny": Profile(
-        name="tiny", image_size=16, episodes=60, heldout_fraction=0.5, wm_profile="cpu", wm_steps=40, hj_steps=30,
-        closed_loop_episodes=2, episode_length=40, probe_seeds=5, rollout_max_windows=200, demo_episodes=6,
-        nominal_steps=20, calibration_alpha=0.5, calibration_episodes=2, heldout_calibration_episodes=2,
-        shield_eval_episodes=2, batch_size=2,
+        name="tiny", image_size=16, episodes=60, heldout_fraction=0.5, wm_steps=40, hj_steps=30,
+        closed_loop_episodes=2, episode_length=40, rollout_max_windows=200, demo_episodes=6, nominal_steps=20,
+        calibration_alpha=0.5, calibration_episodes=2, heldout_calibration_episodes=2, shield_eval_episodes=2,
+        batch_size=2,
         wm_overrides={"policy.cnn_depth": 4, "policy.cnn_multipliers": [1, 2], "policy.mlp_layers": 1,
                       "policy.mlp_units": 16, "policy.deter": 16, "policy.stoch": 4, "policy.hidden": 16,
-                      "policy.margin_units": 16, "policy.seq_len": 6, "batch_size": 4, "save_freq": 1000,
-                      "log_freq": 10, "num_workers": 0},
+                      "policy.margin_units": 16, "policy.seq_len": 6, **_TINY_TRAIN},
         hj_overrides={"policy.critic_hidden_dims": [16, 16], "policy.actor_hidden_dims": [16, 16],
-                      "policy.hj_batch_size": 32, "batch_size": 4, "save_freq": 1000, "log_freq": 10,
-                      "num_workers": 0},
+                      "policy.hj_batch_size": 32, **_TINY_TRAIN},
         nominal_overrides={"policy.down_dims": [16, 32], "policy.diffusion_step_embed_dim": 16,
                            "policy.spatial_softmax_num_keypoints": 4, "policy.num_inference_steps": 2,
-                           "batch_size": 4, "save_freq": 1000, "log_freq": 10, "num_workers": 0},
+                           **_TINY_TRAIN},
     ),
 }
 
@@ -108,9 +105,14 @@ def _image_features(size: int) -> dict[str, Any]:
 
 def _with_image_size(config: Path, size: int, out: Path, updates: dict[str, Any]) -> Path:
     """A copy of a ready config with the run's image size and dataset (draccus reads nested dicts)."""
+    import lerobot.policies  # noqa: F401  (registers LeRobot's policy types)
+    from lerobot.configs import PreTrainedConfig
+
+    import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+
     raw = _json(config)
     raw["dataset"].update(updates)
-    if "image_size" in raw["policy"]:
+    if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(raw["policy"]["type"]))}:
         raw["policy"]["image_size"] = size
     if raw["policy"]["type"] == "diffusion":
         raw["policy"]["input_features"] = _image_features(size)
@@ -148,6 +150,10 @@ class ThermalUnicycleStudy:
         return ThermalUnicycleEnv(**{"image_size": self.profile.image_size,
                                      "episode_length": self.profile.episode_length, **kw})
 
+    def config(self, name: str) -> Path:
+        """The shipped config ``configs/<name>_<profile>.json`` this run starts from."""
+        return CONFIGS / f"{name}_{self.profile.wm_profile}.json"
+
     def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
         cfg = _with_image_size(config, self.profile.image_size, tmp / "train_config.json",
                                {"repo_id": f"local/{dataset.name}", "root": str(dataset)})
@@ -169,14 +175,15 @@ class ThermalUnicycleStudy:
                                 seed=self.seed)
         save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset")
         s = summarize_dataset(root)
-        return (f"{s['episodes']} episodes, {s['frames']} frames, {100 * s['unsafe_frame_fraction']:.1f}% unsafe; "
-                f"{len(splits['train'])} train / {len(splits['heldout'])} held-out episodes", {"summary": s})
+        summary = (f"{s['episodes']} episodes, {s['frames']} frames, {100 * s['unsafe_frame_fraction']:.1f}% unsafe; "
+                   f"{len(splits['train'])} train / {len(splits['heldout'])} held-out episodes")
+        return summary, {"summary": s}
 
     def stage_world_model(self, variant: str):
         def run(tmp: Path) -> tuple[str, dict]:
             heldout = _json(self.path("dataset", "splits.json"))["splits"]["heldout"]
             metrics = self._train(
-                tmp, CONFIGS / f"rssm_{variant}_{self.profile.wm_profile}.json", self.path("dataset", "dataset"),
+                tmp, self.config(f"rssm_{variant}"), self.path("dataset", "dataset"),
                 self.profile.wm_steps, {"policy.val_episodes": heldout, **self.profile.wm_overrides},
                 desc=f"world model {variant}",
             )
@@ -187,10 +194,12 @@ class ThermalUnicycleStudy:
 
     def stage_hj(self, variant: str):
         def run(tmp: Path) -> tuple[str, dict]:
+            # one config for the three variants: the run names its job after the variant
+            job = f"thermal_unicycle_hj_filter_{variant}_{self.profile.wm_profile}"
             metrics = self._train(
-                tmp, CONFIGS / f"hj_filter_{variant}_{self.profile.wm_profile}.json", self.path("dataset", "dataset"),
-                self.profile.hj_steps,
-                {"policy.world_model_path": str(self.path(f"wm_{variant}", "model")), **self.profile.hj_overrides},
+                tmp, self.config("hj_filter"), self.path("dataset", "dataset"), self.profile.hj_steps,
+                {"job_name": job, "policy.world_model_path": str(self.path(f"wm_{variant}", "model")),
+                 **self.profile.hj_overrides},
                 desc=f"HJ filter {variant}",
             )
             return f"trained {self.profile.hj_steps} steps; last loss {metrics.get('loss')}", {"metrics": metrics}
@@ -207,7 +216,7 @@ class ThermalUnicycleStudy:
         p = self.profile
         dataset = self.path("dataset", "dataset")
         splits = str(self.path("dataset", "splits.json"))
-        common = dict(splits_file=splits, split="heldout", device=self.device, progress=self.progress)
+        common = {"splits_file": splits, "split": "heldout", "device": self.device, "progress": self.progress}
         seeds = tuple(range(p.probe_seeds))
         raw = diagnose_observability(dataset, tmp / "observability_raw", None, seeds=seeds, **common)
         wms = {v: load_world_model(self.path(f"wm_{v}", "model"), self.device, name=VARIANT_NAMES[v]) for v in VARIANTS}
@@ -225,13 +234,18 @@ class ThermalUnicycleStudy:
 
     def _filter_shield(self, variant: str, folder: Path) -> Path:
         """Least-restrictive HJ filter around the "stay" nominal, as one self-contained shield folder."""
-        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
         from lerobot.configs import FeatureType, PolicyFeature
         from lerobot.policies.factory import make_pre_post_processors
+
+        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
         from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
-        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
         from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
-        from lerobot_safety.policies.unicycle_demonstrator.modeling_unicycle_demonstrator import UnicycleDemonstratorPolicy
+        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
+            UnicycleDemonstratorConfig,
+        )
+        from lerobot_safety.policies.unicycle_demonstrator.modeling_unicycle_demonstrator import (
+            UnicycleDemonstratorPolicy,
+        )
 
         nominal_dir = folder.parent / f"{folder.name}_nominal"
         if not nominal_dir.exists():
@@ -241,7 +255,7 @@ class ThermalUnicycleStudy:
             nominal.save_pretrained(nominal_dir)
             for pipe in make_pre_post_processors(cfg):
                 pipe.save_pretrained(nominal_dir)
-        base = _json(CONFIGS / f"shield_least_restrictive_{'paper' if self.profile.name == 'paper' else 'cpu'}.json")
+        base = _json(self.config("shield_least_restrictive"))
         base["device"] = self.device
         shield_cfg = SafetyShieldConfig(**base, nominal_path=str(nominal_dir),
                                         world_model_path=str(self.path(f"wm_{variant}", "model")),
@@ -272,21 +286,20 @@ class ThermalUnicycleStudy:
         demos = record_dataset(episodes=p.demo_episodes, root=tmp / "demos", seed=self.seed + 1,
                                image_size=p.image_size, policy="goal", options={"goal": (0.0, 0.0)},
                                progress=self.progress)
-        metrics = self._train(tmp, CONFIGS / f"diffusion_nominal_{'paper' if p.name == 'paper' else 'cpu'}.json",
+        metrics = self._train(tmp, self.config("diffusion_nominal"),
                               demos, p.nominal_steps, p.nominal_overrides, desc="diffusion nominal")
         shutil.rmtree(demos)
         return f"{p.demo_episodes} demonstrations, trained {p.nominal_steps} steps; last loss {metrics.get('loss')}", {}
 
     def stage_mps(self, tmp: Path) -> tuple[str, dict]:
         import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+        from lerobot_safety.evaluation import evaluate_policy
         from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
         from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
-
-        from lerobot_safety.evaluation import evaluate_policy
         from lerobot_safety.shields.calibrate import calibrate_shield
 
         p = self.profile
-        base = _json(CONFIGS / f"shield_mps_{'paper' if p.name == 'paper' else 'cpu'}.json")
+        base = _json(self.config("shield_mps"))
         base.update(device=self.device, fallback="hj")
         shield = SafetyShieldConfig(**base, nominal_path=str(self.path("nominal", "model")),
                                     world_model_path=str(self.path("wm_mm", "model")),
@@ -304,7 +317,7 @@ class ThermalUnicycleStudy:
             (tmp / "calibration").mkdir(exist_ok=True)
             (tmp / "calibration" / "calibration_report.md").write_text(
                 f"# Conformal calibration of the MPS shield\n\n**Not calibrated**: {err}\n\n"
-                f"The shield was evaluated with its uncalibrated threshold eps = {base['eps']}.\n")
+                f"The shield was evaluated with its uncalibrated threshold eps = {shield.eps}.\n")
             calibration, summary = {"error": str(err)}, f"not calibrated ({err})"
         label = "calibrated" if "error" not in calibration else "uncalibrated"
         evaluation = evaluate_policy(tmp / "shield", env, p.shield_eval_episodes, batch_size=p.batch_size,
