@@ -89,15 +89,15 @@ def test_failure_probability_and_verdict_by_hand():
 
 def test_chunk_score_matches_a_manual_rollout(parts):
     shield = make_shield(parts)
-    wm = shield.world_model.model
-    latent = wm.initial_state(3)
+    rssm = shield.wm.model.rssm  # the manual rollout uses the RSSM core, the shield its protocol adapter
+    state = rssm.initial_state(3)
     chunks = torch.randn(3, 2, 6, 2)
-    got = chunk_max_failure_probability(wm, latent, chunks, temperature=0.5)
+    got = chunk_max_failure_probability(shield.wm.model, rssm.features(state), chunks, temperature=0.5)
     for b in range(3):
         for c in range(2):
-            start = latent.map(lambda x, b=b: x[b : b + 1])
-            states = wm.imagine(start, chunks[b : b + 1, c], sample=False)
-            want = torch.sigmoid(-wm.margin(wm.features(states)) / 0.5).max()
+            start = state.map(lambda x, b=b: x[b : b + 1])
+            states = rssm.imagine(start, chunks[b : b + 1, c], sample=False)
+            want = torch.sigmoid(-rssm.margin(rssm.features(states)) / 0.5).max()
             assert got[b, c].item() == pytest.approx(want.item(), rel=1e-5)
 
 
@@ -140,7 +140,7 @@ def test_fail_closed(parts, fault, caplog):
     elif fault == "shape":
         batch["observation.images.rgb"] = batch["observation.images.rgb"][:, :, :8]
     elif fault == "world_model":
-        shield.world_model.observe_step = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("WM exploded"))
+        shield.wm.model.filter_step = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("WM exploded"))
     elif fault == "empty_chunk":
         shield.chunker.chunk = lambda b: torch.zeros(1, 0, 2)
     elif fault == "nominal":
