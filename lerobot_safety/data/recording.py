@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from lerobot_safety.data import durability
 from lerobot_safety.data.schema import ENV_STATE_KEY, FAILURE_KEY
 from lerobot_safety.data.writer import SafetyDatasetWriter
 from lerobot_safety.demonstrators import DEMONSTRATOR_MODES, UnicycleDemonstrator
@@ -52,6 +53,28 @@ def episode_seed(seed: int, episode_index: int) -> int:
     return int(np.random.SeedSequence([seed, episode_index]).generate_state(1)[0])
 
 
+RECORDING_FILE = "meta/safety_recording.json"
+# What makes the episodes of a recording: a resume must use exactly these (the episode count may grow).
+RECORDING_SETTINGS = ("env", "seed", "image_size", "max_steps", "policy", "goal", "use_videos")
+
+
+def check_resume_settings(root: Path, settings: dict) -> None:
+    """Raise unless ``settings`` are those the recording at ``root`` was started with (naming each difference)."""
+    path = root / RECORDING_FILE
+    if not path.is_file():
+        raise ValueError(f"cannot resume {root}: {path} is missing, so its recording settings are unknown")
+    stored = json.loads(path.read_text())
+    differ = [f"{k}: recorded with {stored.get(k)!r}, asked for {settings[k]!r}" for k in RECORDING_SETTINGS
+              if _json_value(stored.get(k)) != _json_value(settings[k])]
+    if differ:
+        raise ValueError(f"cannot resume {root} with other settings than it was recorded with ({'; '.join(differ)}); "
+                         "resume with the recorded settings, or record into a new --root")
+
+
+def _json_value(value):
+    return json.loads(json.dumps(value))
+
+
 def record_dataset(
     env: str = "thermal_unicycle",
     episodes: int = 50,
@@ -90,6 +113,10 @@ def record_dataset(
         datasets.disable_progress_bars()
     root = Path(root)
     repo_id = repo_id or f"local/{root.name}"
+    settings = {"env": env, "seed": seed, "image_size": image_size, "max_steps": max_steps, "policy": policy,
+                "goal": list(goal) if goal is not None else None, "use_videos": use_videos}
+    if resume and (root / "meta" / "info.json").is_file():  # (anything else: the writer says what is wrong)
+        check_resume_settings(root, settings)
     gym_env = spec.make_env(image_size, max_steps)
     if resume:
         writer = SafetyDatasetWriter.resume(root, repo_id)
@@ -109,6 +136,7 @@ def record_dataset(
             use_videos=use_videos,
             overwrite=overwrite,
         )
+        durability.write_json_atomically(root / RECORDING_FILE, {**settings, "episodes": episodes, "complete": False})
     with writer:
         start = writer.num_episodes
         bar = tqdm(range(start, episodes), desc=f"recording {env}", unit="ep", disable=not progress,
@@ -133,21 +161,23 @@ def record_dataset(
             writer.save_episode()
             if after_episode is not None:
                 after_episode(ep)
-    (root / "meta" / "safety_recording.json").write_text(
-        json.dumps(
-            {"env": env, "episodes": episodes, "seed": seed, "image_size": image_size,
-             "max_steps": max_steps, "policy": policy, "goal": goal},
-            indent=2,
-        )
-    )
+    durability.write_json_atomically(root / RECORDING_FILE, {**settings, "episodes": episodes, "complete": True})
     return root
 
 
 def summarize_dataset(root: str | Path, repo_id: str | None = None) -> dict:
-    """Summary statistics of a safety dataset, read back through the stock ``LeRobotDataset``."""
+    """Summary statistics of a safety dataset, read back through the stock ``LeRobotDataset`` (offline).
+
+    A dataset left by a killed recording is first repaired (:func:`durability.repair_dataset`).
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    report = durability.repair_dataset(root)
+    if report.episodes == 0:
+        raise ValueError(f"{root} holds no complete episode yet")
     ds = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
     cols = ds.hf_dataset.with_format("numpy", columns=[FAILURE_KEY, "episode_index"]
                                      + ([ENV_STATE_KEY] if ENV_STATE_KEY in ds.features else []))

@@ -16,15 +16,20 @@ Example (a real-robot script recording RGB + tactile)::
                                  failure=spilled, task="pour rice")
             writer.save_episode()
 
-Leaving the ``with`` block finalises the dataset. If the block is left by an exception (including
-Ctrl-C), the partially recorded episode is discarded and the dataset is finalised with every episode
-completed so far, so it always loads with the stock ``LeRobotDataset``.
+Every saved episode is durable the moment ``save_episode`` returns: the dataset is finalised and a commit
+record written (:mod:`lerobot_safety.data.durability`), so even ``kill -9`` loses at most the episode being
+recorded; ``SafetyDatasetWriter.resume`` (and ``lerobot-safety summary``) repair what a killed process left,
+offline. Ctrl-C or SIGTERM while an episode is being saved is held back until it is committed. Leaving the
+``with`` block (also by an exception) discards a partially recorded episode and closes the dataset.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
+import signal
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,6 +37,7 @@ from typing import Any
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from lerobot_safety.data import durability
 from lerobot_safety.data.schema import (
     ACTION_KEY,
     ENV_STATE_KEY,
@@ -44,6 +50,26 @@ from lerobot_safety.data.schema import (
 )
 
 logger = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """Hold SIGINT / SIGTERM back while the block runs, then deliver them (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, _frame: received.append(signum))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if received:
+            logger.warning("signal %s arrived while an episode was being saved: delivered now that it is committed",
+                           received[0])
+            signal.raise_signal(received[0])
 
 
 def _is_lerobot_dataset(root: Path) -> bool:
@@ -88,6 +114,10 @@ class SafetyDatasetWriter:
     def __init__(self, dataset: LeRobotDataset):
         check_safety_dataset_features(dataset.meta.features)
         self.dataset = dataset
+        self._lock = durability.RecordingLock(dataset.root)
+        self._commit = durability.read_commit(dataset.root)
+        if self._commit is None:  # a new dataset (or one without a record): its state now is the first commit
+            self._commit = durability.write_commit(dataset.root)
         feats = dataset.meta.features
         self.modalities = recorded_modalities(feats)
         self.image_shapes = {m: tuple(feats[image_key(m)]["shape"]) for m in self.modalities}
@@ -128,13 +158,17 @@ class SafetyDatasetWriter:
         return cls(dataset)
 
     @classmethod
-    def resume(cls, root: str | Path, repo_id: str | None = None) -> SafetyDatasetWriter:
+    def resume(cls, root: str | Path, repo_id: str | None = None,
+               image_writer_threads: int = 0) -> SafetyDatasetWriter:
+        """Append to an existing dataset, first repairing what an interrupted (even killed) recording left."""
         root = prepare_root(root, resume=True)
-        if repo_id is None:
-            import json
-
-            repo_id = json.loads((root / "meta" / "info.json").read_text()).get("repo_id") or f"local/{root.name}"
-        return cls(LeRobotDataset.resume(repo_id=repo_id, root=root))
+        report = durability.repair_dataset(root)
+        if report.repaired:
+            logger.warning(report.describe())
+        repo_id = repo_id or f"local/{root.name}"
+        dataset = LeRobotDataset.resume(repo_id=repo_id, root=root, video_backend="pyav",
+                                        image_writer_threads=image_writer_threads)
+        return cls(dataset)
 
     # ------------------------------------------------------------------ writing
     @property
@@ -193,9 +227,34 @@ class SafetyDatasetWriter:
         self.dataset.add_frame(frame)
 
     def save_episode(self) -> None:
+        """Save the buffered episode; when this returns it is complete on disk and committed.
+
+        If saving fails, the dataset is rolled back to the last committed episode and the writer closed.
+        """
+        if self._closed:
+            raise RuntimeError("the writer is closed")
         if not self.dataset.has_pending_frames():
             raise ValueError("cannot save an empty episode: add frames first")
-        self.dataset.save_episode()
+        with signals_deferred():
+            try:
+                self.dataset.save_episode()
+                durability.continue_in_new_files(self.dataset)
+                self._commit = durability.write_commit(self.dataset.root, self._commit)
+            except BaseException:
+                self._abort()
+                raise
+
+    def _abort(self) -> None:
+        """Close after a failed save: whatever the half-saved episode wrote is rolled back."""
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self.dataset.clear_episode_buffer()  # LeRobot's buffer may be half consumed by the failed save
+        with contextlib.suppress(Exception):
+            self.dataset.finalize()
+        try:
+            durability.repair_dataset(self.dataset.root, lock_held=True)
+        finally:
+            self._lock.release()
 
     def discard_episode(self) -> None:
         """Drop the frames buffered for the current episode (nothing of it reaches the dataset)."""
@@ -210,7 +269,12 @@ class SafetyDatasetWriter:
             logger.warning("discarding an unsaved, partially recorded episode")
             self.discard_episode()
         self.dataset.finalize()
+        durability.release_for_reading(self.dataset)
         self._closed = True
+        try:  # removes the staged frames of a discarded episode, if any
+            durability.repair_dataset(self.dataset.root, lock_held=True)
+        finally:
+            self._lock.release()
 
     def __enter__(self) -> SafetyDatasetWriter:
         return self
