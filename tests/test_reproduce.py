@@ -187,3 +187,22 @@ def test_rerun_skips_finished_stages(study):
                             "diagnostics", "closed_loop", "mps"}
     after = json.loads((out / "report.json").read_text())
     assert after["results"] == json.loads(before)["results"]
+
+
+@pytest.mark.parametrize("foreign", ["user_folder", "other_manifest", "file"])
+def test_stage_never_deletes_what_is_not_its_own(tmp_path, foreign):
+    """Only folders with a stage manifest (or the .partial- prefix) are deleted; anything else is an error."""
+    target = tmp_path / "dataset"
+    if foreign == "file":
+        target.write_text("keep me")
+        keep = target
+    else:
+        target.mkdir()
+        keep = target / "precious.txt"
+        keep.write_text("keep me")
+        if foreign == "other_manifest":
+            (target / "manifest.json").write_text(json.dumps({"name": "someone else's"}))
+    calls = []
+    with pytest.raises(FileExistsError, match=r"dataset is in the way of the stage 'dataset'.*refusing to delete"):
+        Pipeline(tmp_path, log=lambda m: None).run("dataset", _stage(calls), {})
+    assert calls == [] and keep.read_text() == "keep me"

@@ -147,8 +147,12 @@ class Pipeline:
             self.results[name] = result
             return result
         partial = self.out / f".partial-{name}"
+        if final.exists() or final.is_symlink():
+            _check_own_stage(final)
         for stale in (partial, final):
-            if stale.exists():
+            if stale.is_symlink() or stale.is_file():
+                stale.unlink()
+            elif stale.exists():
                 shutil.rmtree(stale)
         partial.mkdir(parents=True)
         start = time.perf_counter()
@@ -166,6 +170,30 @@ class Pipeline:
         result = StageResult(name, final, False, wall, summary, {**data, "_key": files_digest})
         self.results[name] = result
         return result
+
+
+class ForeignFolderError(FileExistsError):
+    """Something that is not one of the pipeline's own stages is where a stage must be written."""
+
+
+def _check_own_stage(path: Path) -> None:
+    """Raise unless ``path`` is a stage folder this pipeline wrote (it carries a stage manifest).
+
+    A stage is recomputed by deleting its old folder; anything else in its place (a user's data, a folder
+    that only happens to be named like a stage) is never deleted.
+    """
+    manifest = path / MANIFEST
+    own = False
+    if path.is_dir() and not path.is_symlink() and manifest.is_file():
+        try:
+            own = {"key", "files", "files_digest"} <= set(json.loads(manifest.read_text()))
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError):
+            own = False
+    if not own:
+        raise ForeignFolderError(
+            f"{path} is in the way of the stage {path.name!r} but is not one of this pipeline's stages "
+            f"(no stage {MANIFEST}): refusing to delete it. Move it away or choose another --out."
+        )
 
 
 _TEXT_SUFFIXES = {".md", ".json", ".txt", ".log", ".csv"}
