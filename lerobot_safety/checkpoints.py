@@ -1,18 +1,27 @@
-"""Strict checkpoint loading, shared by every model of the package.
+"""Strict checkpoint loading, shared by every model of the package: the one place for weight integrity.
 
 LeRobot's ``PreTrainedPolicy.from_pretrained`` loads with ``strict=False``: a checkpoint that lacks a
 sub-model's weights would silently run with that sub-model at its random initialisation. For safety
 software that is never acceptable, so every loader here compares the checkpoint's keys and shapes with
 the model built from its config and raises :class:`CheckpointMismatchError` naming what differs.
+
+Keys and shapes do not catch damaged tensor *data* (flipped bytes still load as finite numbers), so every
+weights file our models save is listed with its sha256 in ``weights_manifest.json`` beside it
+(:func:`write_weights_manifest`), and loading verifies it (:func:`verify_weights`,
+:func:`load_safetensors`); a file that does not match is a :class:`CheckpointIntegrityError` naming it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 
 
 class CheckpointMismatchError(RuntimeError):
@@ -22,7 +31,80 @@ class CheckpointMismatchError(RuntimeError):
 # The name the shield code used first; kept so callers can catch either.
 IncompleteCheckpointError = CheckpointMismatchError
 
+class CheckpointIntegrityError(CheckpointMismatchError):
+    """A weights file does not match the checksum recorded when it was saved (or has none)."""
+
+
 _SHOWN = 8
+WEIGHTS_MANIFEST = "weights_manifest.json"
+MANIFEST_FORMAT = "lerobot_safety.weights/1"
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_weights_manifest(folder: str | Path, names: Iterable[str] | None = None) -> Path:
+    """Record the sha256 of weights files in ``folder/weights_manifest.json`` (atomically).
+
+    ``names``: files of ``folder`` to (re-)record, default every ``*.safetensors`` directly in it; entries
+    of other files already in the manifest are kept.
+    """
+    folder = Path(folder)
+    manifest_file = folder / WEIGHTS_MANIFEST
+    files = json.loads(manifest_file.read_text()).get("files", {}) if manifest_file.is_file() else {}
+    for name in sorted(names) if names is not None else sorted(p.name for p in folder.glob("*.safetensors")):
+        files[name] = sha256_file(folder / name)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{WEIGHTS_MANIFEST}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump({"format": MANIFEST_FORMAT, "files": files}, f, indent=2)
+    os.replace(tmp, manifest_file)
+    return manifest_file
+
+
+def verify_weights(file: str | Path, required: bool = True) -> None:
+    """Raise :class:`CheckpointIntegrityError` unless ``file`` matches its sha256 in the manifest beside it.
+
+    ``required=False`` accepts a file without any manifest in its folder (e.g. a stock LeRobot checkpoint);
+    a manifest that exists but lacks the file, or lists another checksum, is always an error.
+    """
+    file = Path(file)
+    manifest_file = file.parent / WEIGHTS_MANIFEST
+    if not manifest_file.is_file():
+        if required:
+            raise CheckpointIntegrityError(
+                f"{file} has no {WEIGHTS_MANIFEST} beside it, so its weights cannot be verified "
+                "(saved by an older version, or copied without it): save the model again"
+            )
+        return
+    try:
+        manifest = json.loads(manifest_file.read_text())
+        expected = manifest["files"][file.name] if manifest.get("format") == MANIFEST_FORMAT else None
+    except (json.JSONDecodeError, KeyError, TypeError):
+        expected = None
+    if expected is None:
+        raise CheckpointIntegrityError(f"{manifest_file} is damaged or does not list {file.name}")
+    if not file.is_file():
+        raise CheckpointMismatchError(f"{file} is missing: refusing to run a model with random weights")
+    if sha256_file(file) != expected:
+        raise CheckpointIntegrityError(
+            f"{file} does not match the sha256 recorded when it was saved: the weights were modified or damaged"
+        )
+
+
+def load_safetensors(file: str | Path, device: str = "cpu", required: bool = True) -> dict[str, torch.Tensor]:
+    """Verify ``file`` (:func:`verify_weights`) and load its tensors; read errors name the file."""
+    from safetensors.torch import load_file
+
+    verify_weights(file, required=required)
+    try:
+        return load_file(str(file), device=device)
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointMismatchError(f"{file} cannot be read as safetensors: {err}") from err
 
 
 def _shapes(tensors: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, ...]]:
@@ -57,8 +139,11 @@ def check_safetensors_file(module: torch.nn.Module, file: str | Path) -> None:
     file = Path(file)
     if not file.is_file():
         raise CheckpointMismatchError(f"{file} is missing: refusing to run a model with random weights")
-    with safe_open(str(file), framework="pt") as f:
-        found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118
+    try:
+        with safe_open(str(file), framework="pt") as f:
+            found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointMismatchError(f"{file} cannot be read as safetensors: {err}") from err
     problem = mismatch_report(_shapes(module.state_dict()), found)
     if problem:
         raise CheckpointMismatchError(f"{file} does not match the model built from its config: {problem}")

@@ -78,7 +78,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lerobot_safety.checkpoints import load_state_dict_strict
+from lerobot_safety.checkpoints import (
+    CheckpointMismatchError,
+    load_safetensors,
+    load_state_dict_strict,
+    write_weights_manifest,
+)
 from lerobot_safety.hj.dynamics import LatentDynamics, StartStates
 from lerobot_safety.hj.filter import HJSafetyFilter
 from lerobot_safety.hj.networks import HJNetworks
@@ -602,8 +607,10 @@ class HJTrainer:
 
     # ------------------------------------------------------------------------------------ checkpoints
     def save(self, path: str | Path) -> None:
-        """Save the networks (weights + targets + bounds) and the config to a safetensors file."""
+        """Save the networks (weights + targets + bounds) and the config to a safetensors file, with its
+        sha256 in the ``weights_manifest.json`` beside it."""
         save_hj_networks(self.networks, path, self.config)
+        write_weights_manifest(Path(path).parent, [Path(path).name])
 
     def load(self, path: str | Path) -> None:
         """Strictly load network weights saved by :meth:`save` (missing/unexpected keys raise)."""
@@ -636,17 +643,21 @@ def save_hj_networks(nets: HJNetworks, path: str | Path, config: HJConfig | None
 
 
 def _read_checkpoint(path: str | Path) -> tuple[dict[str, Tensor], dict[str, str]]:
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+    """Tensors and metadata of an HJ file; verified against its manifest entry when one is beside it."""
+    from safetensors import SafetensorError, safe_open
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"HJ checkpoint not found: {path}")
-    with safe_open(str(path), framework="pt") as f:
-        metadata = f.metadata() or {}
+    state = load_safetensors(path, required=False)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except SafetensorError as err:
+        raise CheckpointMismatchError(f"{path} cannot be read as safetensors: {err}") from err
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not an HJ checkpoint (format={metadata.get('format')!r})")
-    return load_file(str(path)), metadata
+    return state, metadata
 
 
 def load_hj_networks(

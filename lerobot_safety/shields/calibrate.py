@@ -7,16 +7,18 @@
    accepted (``max_k p_fail < eps``) with probability at most ``alpha``.
 3. On a separate set of ``heldout_episodes`` (disjoint seeds), measure the empirical false-acceptance rate
    (failure-inducing chunks that ``eps`` would have accepted) with its Wilson interval.
-4. Write ``eps`` into the shield's ``config.json`` (atomically, only after everything succeeded) and a
-   report (JSON + Markdown + the score histogram) into ``out``.
+4. Write ``eps`` into the shield's ``config.json`` (atomically, only after everything succeeded, with the
+   shield's record re-sealed: eps, alpha, n and the checksum over config and parts) and a report
+   (JSON + Markdown + the score histogram) into ``out``.
+
+A threshold outside ``(0, 1)`` is an error and nothing is written: ``eps >= 1`` would accept every chunk
+(the shield switched off), ``eps <= 0`` none.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,11 +87,21 @@ def _scores(records: list[EpisodeRecord]) -> list[float]:
     return [s for s in (failure_inducing_score(r) for r in records) if s is not None]
 
 
-def _write_json_atomically(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=4)
-    os.replace(tmp, path)
+def check_threshold(eps: float, n: int, k: int) -> None:
+    """Raise unless the calibrated ``eps`` gives a shield that can both accept and reject chunks."""
+    if eps >= 1.0:
+        raise ValueError(
+            f"calibration gives eps = {eps}: the world model predicts max p_fail = 1.0 (saturated) for the k={k}-th "
+            f"most confident of the n={n} failure-inducing chunks, so it cannot separate the calibration failures "
+            "from other chunks; a shield with eps >= 1 would accept every chunk. Nothing was written: train the "
+            "world model longer or calibrate with another nominal / more episodes"
+        )
+    if eps <= 0.0:
+        raise ValueError(
+            f"calibration gives eps = {eps}: the world model predicts p_fail = 0 for the k={k}-th of the n={n} "
+            "failure-inducing chunks, so it does not see the calibration failures; a shield with eps <= 0 would "
+            "accept no chunk. Nothing was written"
+        )
 
 
 def calibrate_shield(
@@ -104,7 +116,7 @@ def calibrate_shield(
     device: str = "cpu",
     progress: bool = True,
 ) -> CalibrationResult:
-    from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy
+    from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy, write_sealed_config
 
     shield_path = Path(shield_path)
     config_file = shield_path / "config.json"
@@ -129,6 +141,7 @@ def calibrate_shield(
             "Run more --episodes (nothing was written)."
         ) from err
     eps = float(report["eps"])
+    check_threshold(eps, int(report["n"]), int(report["k"]))
     held = closed_loop_episodes(shield, env_cfg, heldout_episodes, batch_size,
                                 start_seed=seed + HELDOUT_SEED_OFFSET, progress=progress) if heldout_episodes else []
     held_scores = _scores(held)
@@ -154,5 +167,5 @@ def calibrate_shield(
     (out / "calibration_report.md").write_text(result.markdown())
     saved.update(eps=eps, enabled=True, calibration={k: v for k, v in result.to_dict().items()
                                                      if k not in ("scores", "heldout_scores")})
-    _write_json_atomically(config_file, saved)
+    write_sealed_config(shield_path, saved)
     return result

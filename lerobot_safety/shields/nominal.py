@@ -21,6 +21,7 @@ from lerobot_safety.checkpoints import (  # noqa: F401  (re-exported: callers ca
     CheckpointMismatchError,
     IncompleteCheckpointError,
     check_safetensors_file,
+    verify_weights,
 )
 
 SAFETENSORS_NAME = "model.safetensors"
@@ -40,6 +41,8 @@ def load_policy_strict(folder: str | Path, device: str = "cpu") -> tuple[PreTrai
     cfg.pretrained_path = folder
     cfg.device = device
     policy_cls = get_policy_class(cfg.type)
+    if not getattr(policy_cls, "loads_strictly", False):  # (strict classes verify their own weights)
+        verify_weights(folder / SAFETENSORS_NAME, required=False)  # stock LeRobot checkpoints have no manifest
     policy = policy_cls.from_pretrained(folder, config=cfg)
     if not getattr(policy_cls, "loads_strictly", False):  # classes that check their own parts say so
         check_checkpoint_complete(policy, folder)

@@ -16,6 +16,10 @@ policy), ``world_model_path`` (``safety_rssm``), ``hj_path`` (an ``hj_filter`` f
 world model, or a bare HJ-networks safetensors file). ``save_pretrained`` copies everything into one
 self-contained folder (``nominal/``, ``world_model/``, ``hj_filter/`` or ``hj.safetensors``, each with its
 processors) and the saved config refers to those; loading with any part missing is an error.
+
+A saved shield is sealed: ``record`` holds the ``eps`` it runs with, the calibration it came from (``alpha``,
+``n``; none for a hand-set ``eps``), the sha256 of every part file and a checksum over the config and the
+parts. Loading checks all of it, so a hand-edited or missing ``eps``, a swapped or damaged part is an error.
 """
 
 from __future__ import annotations
@@ -30,6 +34,16 @@ SHIELD_MODES = ("mps", "least_restrictive")
 FALLBACKS = ("zero", "hold", "hj")
 
 
+def check_eps(eps) -> float:
+    """``eps`` as a float in ``(0, 1)``, else a ``ValueError`` that says what the value would do."""
+    if isinstance(eps, bool) or not isinstance(eps, int | float) or not 0.0 < float(eps) < 1.0:
+        raise ValueError(
+            f"eps must lie strictly between 0 and 1, got {eps!r}: a chunk is accepted iff max p_fail < eps, so "
+            "eps >= 1 would accept every chunk (the shield switched off) and eps <= 0 none"
+        )
+    return float(eps)
+
+
 @PreTrainedConfig.register_subclass("safety_shield")
 @dataclass
 class SafetyShieldConfig(UntrainedPolicyConfig):
@@ -37,7 +51,7 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
     nominal_path: str | None = None
     world_model_path: str | None = None
     hj_path: str | None = None
-    # MPS: accept a chunk iff max_k p_fail < eps (eps >= 1 or enabled=False: accept every finite chunk).
+    # MPS: accept a chunk iff max_k p_fail < eps, 0 < eps < 1 (enabled=False: accept every finite chunk).
     eps: float = 0.5
     enabled: bool = True
     n_execute: int = 8
@@ -48,6 +62,7 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
     q_eps: float = 0.3
     fallback: str = "zero"
     calibration: dict | None = None  # written by `lerobot-safety calibrate`
+    record: dict | None = None  # written on save (see the module docstring), checked on load
 
     def __post_init__(self):
         super().__post_init__()
@@ -59,8 +74,7 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
             raise ValueError(f"mode={self.mode!r} / fallback={self.fallback!r} needs hj_path (a trained HJ filter)")
         if self.n_execute < 1 or self.action_stride < 1:
             raise ValueError("n_execute and action_stride must be >= 1")
-        if not 0.0 < self.eps:
-            raise ValueError(f"eps must be > 0, got {self.eps}")
+        check_eps(self.eps)
 
     def validate_features(self) -> None:
         if self.nominal_path is None or self.world_model_path is None:

@@ -66,11 +66,10 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
-from safetensors.torch import load_file
 from safetensors.torch import save_model as save_model_as_safetensor
 from torch import Tensor
 
-from lerobot_safety.checkpoints import load_state_dict_strict
+from lerobot_safety.checkpoints import load_safetensors, load_state_dict_strict, write_weights_manifest
 from lerobot_safety.hj import (
     HJNetworks,
     HJSafetyFilter,
@@ -314,6 +313,7 @@ class HJFilterPolicy(PreTrainedPolicy):
         # The networks alone in lerobot_safety.hj's checkpoint format, for tools that take an HJ file
         # (e.g. safety_shield's hj_path); derived from the same state, written at the same time.
         save_hj_networks(self.networks, save_directory / HJ_EXPORT_NAME, self.config.hj_config())
+        write_weights_manifest(save_directory)  # sha256 of both weights files, checked on load
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *args: Any, config: HJFilterConfig | None = None,
@@ -336,6 +336,6 @@ class HJFilterPolicy(PreTrainedPolicy):
     @classmethod
     def _load_as_safetensor(cls, model: HJFilterPolicy, model_file: str, map_location: str, strict: bool):
         """Strict whatever ``strict`` says (LeRobot passes ``strict=False``)."""
-        state = load_file(model_file, device=str(map_location) if map_location else "cpu")
+        state = load_safetensors(model_file, device=str(map_location) if map_location else "cpu")
         load_state_dict_strict(model, state, f"hj_filter checkpoint {model_file}")
         return model

@@ -23,10 +23,14 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_IMAGES
 from lerobot.utils.device_utils import resolve_safetensors_device
-from safetensors.torch import load_file
 from torch import Tensor
 
-from lerobot_safety.checkpoints import CheckpointMismatchError, load_state_dict_strict  # noqa: F401
+from lerobot_safety.checkpoints import (  # noqa: F401  (CheckpointMismatchError: re-exported)
+    CheckpointMismatchError,
+    load_safetensors,
+    load_state_dict_strict,
+    write_weights_manifest,
+)
 from lerobot_safety.data.splits import split_episodes
 from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig
 
@@ -150,9 +154,14 @@ class SafetyRSSMPolicy(PreTrainedPolicy):
     def _load_as_safetensor(cls, model: SafetyRSSMPolicy, model_file: str, map_location: str, strict: bool):
         """Strict loading whatever ``strict`` says: LeRobot loads with ``strict=False``, which would leave
         missing weights at their random initialisation silently."""
-        state = load_file(model_file, device=resolve_safetensors_device(map_location))
+        state = load_safetensors(model_file, device=resolve_safetensors_device(map_location))
         load_state_dict_strict(model, state, f"safety_rssm checkpoint {model_file}")
         return model
+
+    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
+        """LeRobot's save, plus the sha256 of the weights (``weights_manifest.json``), checked on load."""
+        super()._save_pretrained(save_directory, state_dict)
+        write_weights_manifest(save_directory)
 
     # ------------------------------------------------------------------------- LeRobot API
     def get_optim_params(self) -> list[dict[str, Any]]:

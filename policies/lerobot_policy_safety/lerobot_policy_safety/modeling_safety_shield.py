@@ -19,8 +19,12 @@ and appended to :attr:`SafetyShieldPolicy.decision_log` (cleared by ``reset()``)
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import os
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -31,14 +35,99 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
+from lerobot_safety.checkpoints import CheckpointIntegrityError, sha256_file
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
 from lerobot_safety.shields.nominal import NominalChunker, action_normalizer, load_policy_strict
 
-from .configuration_safety_shield import SafetyShieldConfig
+from .configuration_safety_shield import SafetyShieldConfig, check_eps
 
 logger = logging.getLogger(__name__)
 
 NOMINAL_DIR, WORLD_MODEL_DIR, HJ_DIR, HJ_FILE = "nominal", "world_model", "hj_filter", "hj.safetensors"
+CONFIG_NAME = "config.json"
+RECORD_FORMAT = "lerobot_safety.shield/1"
+PART_FIELDS = ("nominal_path", "world_model_path", "hj_path")
+
+
+class ShieldRecordError(ValueError):
+    """A saved shield's config or parts differ from what was recorded when it was saved or calibrated."""
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
+def part_file(folder: Path, rel: str, what: str) -> Path:
+    """``folder / rel`` (``rel`` relative, or absolute), refusing anything that resolves outside ``folder``."""
+    path = Path(rel) if Path(rel).is_absolute() else folder / rel
+    if not path.resolve().is_relative_to(folder.resolve()):
+        raise ShieldRecordError(f"{what} {rel!r} of the shield {folder} resolves outside the shield folder: "
+                                "a saved shield only loads its own parts")
+    return path
+
+
+def _part_files(folder: Path, config: dict) -> dict[str, str]:
+    """sha256 of every file of the shield's parts and of its top-level processors, by relative path."""
+    paths = [part_file(folder, config[f], f) for f in PART_FIELDS if config.get(f) is not None]
+    paths += [p for p in folder.iterdir() if p.is_file() and p.name.startswith("policy_")]
+    files = [q for p in paths for q in (sorted(p.rglob("*")) if p.is_dir() else [p]) if q.is_file()]
+    return {f.relative_to(folder).as_posix(): sha256_file(f) for f in files}
+
+
+def shield_record(folder: str | Path, config: dict) -> dict:
+    """The record a saved shield carries in ``config["record"]`` (see ``configuration_safety_shield``)."""
+    config = {k: v for k, v in config.items() if k != "record"}
+    calibration = config.get("calibration") or None
+    files = _part_files(Path(folder), config)
+    return {
+        "format": RECORD_FORMAT,
+        "eps": config["eps"],
+        "calibration": None if calibration is None else {k: calibration.get(k) for k in ("alpha", "n", "k", "q")},
+        "files": files,
+        "checksum": _digest({"config": config, "files": files}),
+    }
+
+
+def write_sealed_config(folder: str | Path, config: dict) -> None:
+    """Write ``config`` with its record as ``folder/config.json``, atomically."""
+    folder = Path(folder)
+    sealed = {**config, "record": shield_record(folder, config)}
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{CONFIG_NAME}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(sealed, f, indent=4)
+    os.replace(tmp, folder / CONFIG_NAME)
+
+
+def check_shield_folder(folder: str | Path) -> dict:
+    """The raw ``config.json`` of a saved shield, after checking it against its record (raises on any mismatch)."""
+    folder = Path(folder)
+    file = folder / CONFIG_NAME
+    try:
+        raw = json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ShieldRecordError(f"{file} cannot be read: {err}") from err
+    if "eps" not in raw:
+        raise ShieldRecordError(f"{file} has no eps: a shield never runs with a default threshold")
+    check_eps(raw["eps"])
+    record = raw.get("record")
+    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
+        raise ShieldRecordError(f"{file} carries no shield record (saved by an older version or assembled by "
+                                "hand): assemble it again with `lerobot-safety shield` (and calibrate it)")
+    if record.get("eps") != raw["eps"]:
+        raise ShieldRecordError(f"{file} has eps = {raw['eps']!r}, but the shield was saved / calibrated with "
+                                f"eps = {record.get('eps')!r}: config.json was edited")
+    config = {k: v for k, v in raw.items() if k != "record"}
+    for rel, sha in record.get("files", {}).items():
+        path = part_file(folder, rel, "part file")
+        if not path.is_file():
+            raise FileNotFoundError(f"the shield folder {folder} lacks {path}: it is not self-contained")
+        if sha256_file(path) != sha:
+            raise CheckpointIntegrityError(f"{path} does not match the sha256 recorded when the shield was saved: "
+                                           "the part was modified or damaged")
+    if _digest({"config": config, "files": record.get("files", {})}) != record.get("checksum"):
+        raise ShieldRecordError(f"{file} differs from the configuration the shield was saved / calibrated with "
+                                "(its checksum does not match): config.json was edited")
+    return raw
 
 
 class ShieldInputError(ValueError):
@@ -225,7 +314,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
                 self.world_model.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
                 cfg.action_stride, cfg.rollout_horizon,
             ).cpu()
-            verdict = mps_verdict(scores, cfg.eps if cfg.enabled else 1.0)
+            verdict = mps_verdict(scores, check_eps(cfg.eps) if cfg.enabled else 1.0)  # never eps >= 1 enabled
             n = min(cfg.n_execute, chunk_env.shape[1])
             for b in torch.nonzero(replan).flatten().tolist():
                 max_p[b] = verdict.max_p_fail[b]
@@ -281,12 +370,14 @@ class SafetyShieldPolicy(PreTrainedPolicy):
                 shutil.copyfile(cfg.hj_path, save_directory / HJ_FILE)
         saved = SafetyShieldConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
                                       "nominal_path": NOMINAL_DIR, "world_model_path": WORLD_MODEL_DIR,
-                                      "hj_path": hj_saved})
+                                      "hj_path": hj_saved, "record": None})
         saved._save_pretrained(save_directory)
         from .processor_safety_shield import make_safety_shield_pre_post_processors
 
         for pipeline in make_safety_shield_pre_post_processors(saved):
             pipeline.save_pretrained(save_directory)
+        # seal it: the record of eps, calibration and the checksums of every part (checked on load)
+        write_sealed_config(save_directory, json.loads((save_directory / CONFIG_NAME).read_text()))
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: SafetyShieldConfig | None = None,
@@ -294,11 +385,14 @@ class SafetyShieldPolicy(PreTrainedPolicy):
         folder = Path(pretrained_name_or_path)
         if not folder.is_dir():
             raise FileNotFoundError(f"{folder} is not a saved safety_shield folder")
+        raw = check_shield_folder(folder)
         config = config or PreTrainedConfig.from_pretrained(folder)
-        for attr in ("nominal_path", "world_model_path", "hj_path"):
+        if config.eps != raw["eps"]:
+            logger.warning("safety_shield: eps %s overrides the saved eps %s of %s", config.eps, raw["eps"], folder)
+        for attr in PART_FIELDS:
             value = getattr(config, attr)
-            if value is not None and not Path(value).is_absolute():
-                setattr(config, attr, str(folder / value))
+            if value is not None:
+                setattr(config, attr, str(part_file(folder, value, attr)))
         missing = [p for p in (config.nominal_path, config.world_model_path) if not Path(p).is_dir()]
         if config.hj_path is not None and not Path(config.hj_path).exists():
             missing.append(config.hj_path)
