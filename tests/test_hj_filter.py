@@ -15,7 +15,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from lerobot_safety.checkpoints import CheckpointMismatchError
+from lerobot_safety.checkpoints import CheckpointMismatchError, write_weights_manifest
 from lerobot_safety.hj import (
     DoubleIntegratorWall,
     FilterDecision,
@@ -437,6 +437,9 @@ def test_save_load_roundtrip_and_strict_keys(trained: HJTrainer, tmp_path):
     del state["critic.net.0.weight"]
     broken = tmp_path / "broken.safetensors"
     save_file(state, str(broken), metadata=metadata)
+    with pytest.raises(CheckpointMismatchError, match="does not list broken.safetensors"):
+        load_hj_networks(broken)  # a manifest beside it that does not know the file
+    write_weights_manifest(tmp_path, [broken.name])  # checksummed as it is now: the key check still refuses it
     with pytest.raises(CheckpointMismatchError, match=r"missing: \['critic.net.0.weight'\]"):
         load_hj_networks(broken)
     with pytest.raises(CheckpointMismatchError, match=r"missing: \['critic.net.0.weight'\]"):

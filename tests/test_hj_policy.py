@@ -20,6 +20,7 @@ from factories import save_with_processors, tiny_rssm_config
 from lerobot_policy_safety.configuration_hj_filter import HJFilterConfig
 from lerobot_policy_safety.configuration_unicycle_demonstrator import UnicycleDemonstratorConfig
 from lerobot_policy_safety.modeling_hj_filter import HJFilterPolicy
+from lerobot_safety.checkpoints import write_weights_manifest
 from lerobot_safety.shields.nominal import IncompleteCheckpointError, load_policy_strict
 
 IMG = 16
@@ -136,6 +137,9 @@ def test_save_load_identical_q_and_missing_weights_are_errors(trained, tmp_path)
     state = load_file(str(broken / "model.safetensors"))
     del state["networks.critic.net.0.weight"]
     save_file(state, str(broken / "model.safetensors"))
+    with pytest.raises(IncompleteCheckpointError, match="does not match the sha256"):
+        HJFilterPolicy.from_pretrained(broken)
+    write_weights_manifest(broken)  # checksummed as it is now: the key check still refuses it
     with pytest.raises(IncompleteCheckpointError, match="networks.critic.net.0.weight"):
         HJFilterPolicy.from_pretrained(broken)
     no_wm = tmp_path / "no_wm"
