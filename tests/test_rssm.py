@@ -21,6 +21,7 @@ from lerobot_policy_safety.modeling_safety_rssm import (
 from lerobot_policy_safety.processor_safety_rssm import make_safety_rssm_pre_post_processors
 from safetensors.torch import load_file, save_file
 
+from lerobot_safety.checkpoints import write_weights_manifest
 from lerobot_safety.world_models import RSSM, LatentState, RSSMConfig, diag_gaussian_kl, hinge_margin_loss
 
 RGB, IR, FAIL = "observation.images.rgb", "observation.images.ir", "observation.failure"
@@ -369,6 +370,7 @@ def test_loading_missing_or_mismatched_weights_raises(tmp_path):
         folder.mkdir()
         (folder / "config.json").write_text((tmp_path / "ok" / "config.json").read_text())
         save_file(state, folder / "model.safetensors")
+        write_weights_manifest(folder)  # checksummed: the key and shape checks are what refuse these
         return folder
 
     missing = {k: v for k, v in weights.items() if not k.startswith("model.margin_head.0")}
