@@ -73,8 +73,9 @@ def _committed(root) -> int:
     return commit["episodes"] if commit else 0
 
 
-def test_sigkilled_recording_keeps_its_episodes_and_resumes_to_the_uninterrupted_dataset(tmp_path):
-    """A real `lerobot-safety record` subprocess SIGKILLed at a random point after >= 2 saved episodes."""
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killed_recording_keeps_its_episodes_and_resumes_to_the_uninterrupted_dataset(tmp_path, sig):
+    """A real `lerobot-safety record` subprocess killed at a random point after >= 2 saved episodes."""
     root = tmp_path / "killed"
     proc = subprocess.Popen(_record_cmd(root, 400), env=cli_env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -86,8 +87,9 @@ def test_sigkilled_recording_keeps_its_episodes_and_resumes_to_the_uninterrupted
             time.sleep(0.02)
         time.sleep(0.1)  # land anywhere: inside an episode, or while one is being saved
     finally:
-        proc.send_signal(signal.SIGKILL)
+        proc.send_signal(sig)
         proc.wait()
+    assert proc.returncode == -sig
     k = _summary_episodes(root)  # repairs, offline
     assert k >= 2 and k == _committed(root)
     total = k + 2
