@@ -467,10 +467,13 @@ def test_rollout_checkpoint_cli(small_dataset, tmp_path):
 
     from safetensors.torch import load_file, save_file
 
+    from lerobot_safety.checkpoints import write_weights_manifest
+
     broken = tmp_path / "broken"
     shutil.copytree(ckpt, broken)
     state = load_file(broken / "model.safetensors")
     save_file({k: v for k, v in state.items() if "margin_head" not in k}, broken / "model.safetensors")
+    write_weights_manifest(broken)  # checksummed as it is now: the key check is what refuses it
     with pytest.raises(ValueError, match="cannot load the world model.*margin_head"):
         load_world_model(broken)
     with pytest.raises(FileNotFoundError, match="no config.json"):
