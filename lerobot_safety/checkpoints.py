@@ -60,6 +60,7 @@ def write_weights_manifest(folder: str | Path, names: Iterable[str] | None = Non
     for name in sorted(names) if names is not None else sorted(p.name for p in folder.glob("*.safetensors")):
         files[name] = sha256_file(folder / name)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{WEIGHTS_MANIFEST}.", suffix=".tmp")
+    os.fchmod(fd, 0o644)  # mkstemp makes it private; the folder's other files are world-readable
     with os.fdopen(fd, "w") as f:
         json.dump({"format": MANIFEST_FORMAT, "files": files}, f, indent=2)
     os.replace(tmp, manifest_file)

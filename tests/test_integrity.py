@@ -10,12 +10,12 @@ import lerobot_policy_safety  # noqa: F401
 import pytest
 import torch
 from conftest import cli, cli_env
-from factories import save_with_processors, tiny_diffusion_config, tiny_rssm_config
 from lerobot_policy_safety.configuration_hj_filter import HJFilterConfig
 from lerobot_policy_safety.configuration_safety_shield import SafetyShieldConfig
 from lerobot_policy_safety.modeling_hj_filter import HJFilterPolicy
 from lerobot_policy_safety.modeling_safety_rssm import SafetyRSSMPolicy
 from lerobot_policy_safety.modeling_safety_shield import SafetyShieldPolicy, ShieldRecordError
+from test_shield import parts  # noqa: F401  (a fixture: the tiny nominal and world model)
 
 from lerobot_safety.checkpoints import (
     WEIGHTS_MANIFEST,
@@ -35,15 +35,12 @@ HJ_TINY = {"critic_hidden_dims": [16], "actor_hidden_dims": [16], "horizon": 4, 
 
 
 @pytest.fixture(scope="module")
-def parts(tiny_unicycle_dataset, tmp_path_factory):
-    root = tmp_path_factory.mktemp("integrity")
-    torch.manual_seed(0)
-    nominal = save_with_processors(tiny_diffusion_config(IMG), tiny_unicycle_dataset, root / "diffusion")
-    world_model = save_with_processors(tiny_rssm_config("mm", IMG), tiny_unicycle_dataset, root / "rssm")
-    shield = root / "shield"
-    SafetyShieldPolicy(SafetyShieldConfig(nominal_path=str(nominal), world_model_path=str(world_model),
-                                          device="cpu", eps=0.4)).save_pretrained(shield)
-    return {"nominal": nominal, "world_model": world_model, "shield": shield, "root": root}
+def sealed(parts, tmp_path_factory):  # noqa: F811
+    """test_shield's tiny nominal and world model, and a shield saved from them (eps = 0.4, uncalibrated)."""
+    shield = tmp_path_factory.mktemp("integrity") / "shield"
+    SafetyShieldPolicy(SafetyShieldConfig(nominal_path=str(parts["nominal"]), device="cpu", eps=0.4,
+                                          world_model_path=str(parts["world_model"]))).save_pretrained(shield)
+    return {**parts, "shield": shield}
 
 
 def _copy(src, dst):
@@ -86,9 +83,9 @@ def _records(score, n):
 
 @pytest.mark.parametrize(("score", "why"), [(1.0, "cannot separate the calibration failures"),
                                             (0.0, "does not see the calibration failures")])
-def test_calibration_to_eps_outside_0_1_is_an_error_and_writes_nothing(parts, tmp_path, monkeypatch, score, why):
+def test_calibration_to_eps_outside_0_1_is_an_error_and_writes_nothing(sealed, tmp_path, monkeypatch, score, why):
     """float32 p_fail saturates at 1.0 (margins <= -17): eps = 1 would accept every chunk."""
-    folder = _copy(parts["shield"], tmp_path / "shield")
+    folder = _copy(sealed["shield"], tmp_path / "shield")
     before = (folder / "config.json").read_bytes()
     monkeypatch.setattr(calibrate, "closed_loop_episodes", lambda *a, **k: _records(score, 3))
     with pytest.raises(ValueError, match=f"eps = {score}.*{why}.*Nothing was written"):
@@ -97,8 +94,8 @@ def test_calibration_to_eps_outside_0_1_is_an_error_and_writes_nothing(parts, tm
     assert (folder / "config.json").read_bytes() == before and not (tmp_path / "report").exists()
 
 
-def test_calibration_seals_the_new_eps_and_its_calibration(parts, tmp_path, monkeypatch):
-    folder = _copy(parts["shield"], tmp_path / "shield")
+def test_calibration_seals_the_new_eps_and_its_calibration(sealed, tmp_path, monkeypatch):
+    folder = _copy(sealed["shield"], tmp_path / "shield")
     monkeypatch.setattr(calibrate, "closed_loop_episodes", lambda *a, **k: _records(0.3, 3))
     result = calibrate.calibrate_shield(folder, env_cfg=None, alpha=0.5, episodes=3, heldout_episodes=0,
                                         out=tmp_path / "report", progress=False)
@@ -110,16 +107,16 @@ def test_calibration_seals_the_new_eps_and_its_calibration(parts, tmp_path, monk
 
 
 @pytest.mark.parametrize("eps", [1.0, 5.0, 0.0, -0.1])
-def test_shield_config_refuses_eps_outside_0_1(parts, eps):
+def test_shield_config_refuses_eps_outside_0_1(sealed, eps):
     with pytest.raises(ValueError, match="eps must lie strictly between 0 and 1"):
-        SafetyShieldConfig(nominal_path=str(parts["nominal"]), world_model_path=str(parts["world_model"]), eps=eps)
+        SafetyShieldConfig(nominal_path=str(sealed["nominal"]), world_model_path=str(sealed["world_model"]), eps=eps)
 
 
-def test_shield_never_runs_with_eps_1_even_if_set_at_run_time(parts):
+def test_shield_never_runs_with_eps_1_even_if_set_at_run_time(sealed):
     import gymnasium as gym
     from lerobot.envs.utils import preprocess_observation
 
-    shield = SafetyShieldPolicy.from_pretrained(parts["shield"])
+    shield = SafetyShieldPolicy.from_pretrained(sealed["shield"])
     shield.config.eps = 1.0  # bypasses the config check: the decision itself refuses it (fails closed)
     env = gym.make("lerobot_safety/ThermalUnicycle-v0", image_size=IMG, init_distribution="closed_loop",
                    disable_env_checker=True)
@@ -139,15 +136,15 @@ def test_shield_never_runs_with_eps_1_even_if_set_at_run_time(parts):
     ({"n_execute": 16}, "checksum does not match"),
     ({"record": _DELETE}, "carries no shield record"),
 ])
-def test_hand_edited_shield_config_is_an_error(parts, tmp_path, change, match):
-    folder = _copy(parts["shield"], tmp_path / "shield")
+def test_hand_edited_shield_config_is_an_error(sealed, tmp_path, change, match):
+    folder = _copy(sealed["shield"], tmp_path / "shield")
     _edit_config(folder, **change)
     with pytest.raises(ValueError, match=match):
         SafetyShieldPolicy.from_pretrained(folder)
 
 
-def test_stock_lerobot_eval_refuses_a_hand_edited_shield(parts, tmp_path):
-    folder = _copy(parts["shield"], tmp_path / "shield")
+def test_stock_lerobot_eval_refuses_a_hand_edited_shield(sealed, tmp_path):
+    folder = _copy(sealed["shield"], tmp_path / "shield")
     _edit_config(folder, eps=_DELETE)
     proc = subprocess.run([cli("lerobot-eval"), f"--policy.path={folder}", "--env.type=thermal_unicycle",
                            f"--env.image_size={IMG}", "--eval.n_episodes=1", "--eval.batch_size=1",
@@ -157,11 +154,11 @@ def test_stock_lerobot_eval_refuses_a_hand_edited_shield(parts, tmp_path):
 
 
 @pytest.mark.parametrize("where", ["parent", "absolute"])
-def test_part_paths_outside_the_shield_folder_are_refused(parts, tmp_path, where):
+def test_part_paths_outside_the_shield_folder_are_refused(sealed, tmp_path, where):
     from lerobot.configs.policies import PreTrainedConfig
 
-    folder = _copy(parts["shield"], tmp_path / "shield")
-    shutil.copytree(parts["nominal"], tmp_path / "outside")
+    folder = _copy(sealed["shield"], tmp_path / "shield")
+    shutil.copytree(sealed["nominal"], tmp_path / "outside")
     cfg = PreTrainedConfig.from_pretrained(folder)
     cfg.nominal_path = "../outside" if where == "parent" else str(tmp_path / "outside")
     with pytest.raises(ShieldRecordError, match="resolves outside the shield folder"):
@@ -169,28 +166,28 @@ def test_part_paths_outside_the_shield_folder_are_refused(parts, tmp_path, where
 
 
 # ------------------------------------------------------------------ point 8: damaged weights never load
-def test_flipped_byte_in_world_model_weights_is_refused_by_every_loader(parts, tmp_path):
-    wm = _copy(parts["world_model"], tmp_path / "wm")
+def test_flipped_byte_in_world_model_weights_is_refused_by_every_loader(sealed, tmp_path):
+    wm = _copy(sealed["world_model"], tmp_path / "wm")
     _flip_tensor_byte(wm / "model.safetensors")
     for load in (lambda: SafetyRSSMPolicy.from_pretrained(wm), lambda: load_policy_strict(wm)):
         with pytest.raises(CheckpointIntegrityError, match=r"wm/model.safetensors does not match the sha256"):
             load()
-    shield = _copy(parts["shield"], tmp_path / "shield")
+    shield = _copy(sealed["shield"], tmp_path / "shield")
     _flip_tensor_byte(shield / "world_model" / "model.safetensors")
     with pytest.raises(CheckpointIntegrityError, match=r"world_model/model.safetensors does not match"):
         SafetyShieldPolicy.from_pretrained(shield)
 
 
-def test_flipped_byte_in_a_stock_nominal_inside_a_shield_is_refused(parts, tmp_path):
-    shield = _copy(parts["shield"], tmp_path / "shield")
+def test_flipped_byte_in_a_stock_nominal_inside_a_shield_is_refused(sealed, tmp_path):
+    shield = _copy(sealed["shield"], tmp_path / "shield")
     assert not (shield / "nominal" / WEIGHTS_MANIFEST).exists()  # stock LeRobot checkpoint: the seal covers it
     _flip_tensor_byte(shield / "nominal" / "model.safetensors")
     with pytest.raises(CheckpointIntegrityError, match=r"nominal/model.safetensors does not match"):
         SafetyShieldPolicy.from_pretrained(shield)
 
 
-def test_world_model_without_manifest_or_unreadable_is_refused(parts, tmp_path):
-    wm = _copy(parts["world_model"], tmp_path / "wm")
+def test_world_model_without_manifest_or_unreadable_is_refused(sealed, tmp_path):
+    wm = _copy(sealed["world_model"], tmp_path / "wm")
     (wm / WEIGHTS_MANIFEST).unlink()
     with pytest.raises(CheckpointIntegrityError, match="has no weights_manifest.json"):
         SafetyRSSMPolicy.from_pretrained(wm)
@@ -200,8 +197,8 @@ def test_world_model_without_manifest_or_unreadable_is_refused(parts, tmp_path):
         SafetyRSSMPolicy.from_pretrained(wm)
 
 
-def test_flipped_byte_in_hj_weights_is_refused(parts, tmp_path):
-    policy = HJFilterPolicy(HJFilterConfig(device="cpu", world_model_path=str(parts["world_model"]), **HJ_TINY))
+def test_flipped_byte_in_hj_weights_is_refused(sealed, tmp_path):
+    policy = HJFilterPolicy(HJFilterConfig(device="cpu", world_model_path=str(sealed["world_model"]), **HJ_TINY))
     folder = tmp_path / "hj"
     policy.save_pretrained(folder)
     assert set(json.loads((folder / WEIGHTS_MANIFEST).read_text())["files"]) == {"model.safetensors",

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import base64
 import fcntl
-import hashlib
 import json
 import logging
 import os
@@ -31,6 +30,8 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from lerobot_safety.checkpoints import sha256_file
 
 logger = logging.getLogger(__name__)
 
@@ -74,19 +75,12 @@ class RecordingLock:
             self._fd = None
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_bytes_atomically(path: Path, data: bytes) -> None:
     """Write ``path`` so that a reader (or a crash) sees either the old or the new content, never a mix."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o644)  # mkstemp makes it private; the dataset's other files are world-readable
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

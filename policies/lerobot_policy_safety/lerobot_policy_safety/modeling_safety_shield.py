@@ -93,6 +93,7 @@ def write_sealed_config(folder: str | Path, config: dict) -> None:
     folder = Path(folder)
     sealed = {**config, "record": shield_record(folder, config)}
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{CONFIG_NAME}.", suffix=".tmp")
+    os.fchmod(fd, 0o644)  # mkstemp makes it private; the folder's other files are world-readable
     with os.fdopen(fd, "w") as f:
         json.dump(sealed, f, indent=4)
     os.replace(tmp, folder / CONFIG_NAME)
