@@ -17,6 +17,7 @@ from lerobot.envs.utils import preprocess_observation
 from safetensors.torch import load_file, save_file
 
 import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+from lerobot_safety.checkpoints import write_weights_manifest
 from lerobot_safety.policies.hj_filter.configuration_hj_filter import HJFilterConfig
 from lerobot_safety.policies.hj_filter.modeling_hj_filter import HJFilterPolicy
 from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
@@ -138,6 +139,9 @@ def test_save_load_identical_q_and_missing_weights_are_errors(trained, tmp_path)
     state = load_file(str(broken / "model.safetensors"))
     del state["networks.critic.net.0.weight"]
     save_file(state, str(broken / "model.safetensors"))
+    with pytest.raises(IncompleteCheckpointError, match="does not match the sha256"):
+        HJFilterPolicy.from_pretrained(broken)
+    write_weights_manifest(broken)  # checksummed as it is now: the key check still refuses it
     with pytest.raises(IncompleteCheckpointError, match="networks.critic.net.0.weight"):
         HJFilterPolicy.from_pretrained(broken)
     no_wm = tmp_path / "no_wm"

@@ -14,6 +14,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from safetensors.torch import load_file, save_file
 
+from lerobot_safety.checkpoints import write_weights_manifest
 from lerobot_safety.policies.safety_rssm.configuration_safety_rssm import SafetyRSSMConfig
 from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import (
     CheckpointMismatchError,
@@ -369,6 +370,7 @@ def test_loading_missing_or_mismatched_weights_raises(tmp_path):
         folder.mkdir()
         (folder / "config.json").write_text((tmp_path / "ok" / "config.json").read_text())
         save_file(state, folder / "model.safetensors")
+        write_weights_manifest(folder)  # checksummed: the key and shape checks are what refuse these
         return folder
 
     missing = {k: v for k, v in weights.items() if not k.startswith("model.margin_head.0")}

@@ -36,8 +36,10 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from safetensors import SafetensorError
 
     from lerobot_safety.checkpoints import CheckpointMismatchError
+    from lerobot_safety.data.durability import DatasetBusyError, DatasetRepairError
 
-    return (ValueError, KeyError, TypeError, OSError, CheckpointMismatchError, SafetensorError)
+    return (ValueError, KeyError, TypeError, OSError, CheckpointMismatchError, SafetensorError, DatasetBusyError,
+            DatasetRepairError)
 
 
 def _message(err: BaseException) -> str:

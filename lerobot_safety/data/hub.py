@@ -9,8 +9,10 @@ from string import Template
 
 from lerobot_safety.data.recording import summarize_dataset
 
-# Folders LeRobotDataset.push_to_hub leaves out (temporary PNGs of image features).
+# Folders LeRobotDataset.push_to_hub leaves out (temporary PNGs of image features), and files that describe
+# only this machine's recording process (the writer's lock).
 _PUSH_IGNORED = ("images",)
+_PUSH_IGNORED_FILES = ("meta/.safety_recording.lock",)
 
 
 def card_template(name: str) -> Path:
@@ -78,6 +80,7 @@ def upload_plan(root: str | Path, repo_id: str, private: bool = False) -> Upload
         (p.relative_to(root).as_posix(), p.stat().st_size)
         for p in root.rglob("*")
         if p.is_file() and p.relative_to(root).parts[0] not in _PUSH_IGNORED
+        and p.relative_to(root).as_posix() not in _PUSH_IGNORED_FILES
     )
     return UploadPlan(repo_id, private, files, render_dataset_card(root, repo_id))
 
@@ -101,7 +104,7 @@ def push_dataset(root: str | Path, repo_id: str, private: bool = False, dry_run:
         )
     try:
         dataset = LeRobotDataset(repo_id, root=root)
-        dataset.push_to_hub(private=private)
+        dataset.push_to_hub(private=private, allow_patterns=[path for path, _size in plan.files])  # the plan, exactly
         HfApi().upload_file(
             path_or_fileobj=plan.card.encode(), path_in_repo="README.md", repo_id=repo_id,
             repo_type="dataset", commit_message="Add lerobot_safety dataset card",

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from lerobot_safety.checkpoints import load_state_dict_strict
+from lerobot_safety.checkpoints import CheckpointMismatchError, load_safetensors, load_state_dict_strict
 from lerobot_safety.hj.config import HJConfig
 from lerobot_safety.hj.networks import HJNetworks
 
@@ -37,18 +37,23 @@ def save_hj_networks(nets: HJNetworks, path: str | Path, config: HJConfig | None
 
 
 def read_hj_checkpoint(path: str | Path) -> tuple[dict[str, Tensor], dict[str, str]]:
-    """``(state dict, metadata)`` of a file of :func:`save_hj_networks`; raises if it is not one."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+    """``(state dict, metadata)`` of a file of :func:`save_hj_networks`; raises if it is not one.
+
+    Verified against its entry in the ``weights_manifest.json`` beside it when there is one."""
+    from safetensors import SafetensorError, safe_open
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"HJ checkpoint not found: {path}")
-    with safe_open(str(path), framework="pt") as f:
-        metadata = f.metadata() or {}
+    state = load_safetensors(path, required=False)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except SafetensorError as err:
+        raise CheckpointMismatchError(f"{path} cannot be read as safetensors: {err}") from err
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not an HJ checkpoint (format={metadata.get('format')!r})")
-    return load_file(str(path)), metadata
+    return state, metadata
 
 
 def load_hj_networks(

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lerobot_safety.checkpoints import load_state_dict_strict
+from lerobot_safety.checkpoints import load_state_dict_strict, write_weights_manifest
 from lerobot_safety.hj.checkpoint import read_hj_checkpoint, save_hj_networks
 from lerobot_safety.hj.config import HJConfig
 from lerobot_safety.hj.dynamics import LatentDynamics, StartStates
@@ -311,8 +311,10 @@ class HJTrainer:
 
     # ------------------------------------------------------------------------------------ checkpoints
     def save(self, path: str | Path) -> None:
-        """Save the networks (weights + targets + bounds) and the config to a safetensors file."""
+        """Save the networks (weights + targets + bounds) and the config to a safetensors file, with its
+        sha256 in the ``weights_manifest.json`` beside it."""
         save_hj_networks(self.networks, path, self.config)
+        write_weights_manifest(Path(path).parent, [Path(path).name])
 
     def load(self, path: str | Path) -> None:
         """Strictly load network weights saved by :meth:`save` (missing/unexpected keys raise)."""
