@@ -58,6 +58,10 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
     action_stride: int = 1
     rollout_horizon: int | None = None
     p_fail_temperature: float = 1.0
+    # Input envelope: an observation value or a nominal action further than envelope_margin x (max - min)
+    # outside the [min, max] of the world model's training data (its saved dataset statistics, per key and
+    # channel) is a fault: the shield falls back and names the key. null disables the range check.
+    envelope_margin: float | None = 0.5
     # least_restrictive: execute a_nom iff Q(z, a_nom) > q_eps (paper 0.3).
     q_eps: float = 0.3
     fallback: str = "zero"
@@ -75,6 +79,8 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
         if self.n_execute < 1 or self.action_stride < 1:
             raise ValueError("n_execute and action_stride must be >= 1")
         check_eps(self.eps)
+        if self.envelope_margin is not None and not self.envelope_margin >= 0:
+            raise ValueError(f"envelope_margin must be >= 0 or null, got {self.envelope_margin!r}")
 
     def validate_features(self) -> None:
         if self.nominal_path is None or self.world_model_path is None:

@@ -2,12 +2,14 @@
 
 Per control step (batch of ``B`` envs, env units in and out):
 
-1. check the observation (every key the nominal and the world model read is present, finite, and of the
-   configured shape);
+1. check the observation: every key the nominal and the world model read is present, a float32 tensor of
+   the configured shape, finite, and inside the world model's training envelope (the saved dataset
+   statistics' per-channel ``[min, max]`` widened by ``envelope_margin`` times its width);
 2. update the world model's filtered latent with this observation and the previously executed action;
 3. ``mps``: where an env has no certified actions queued, take the nominal's whole predicted chunk, roll
    it through the world model and queue its first ``n_execute`` actions iff ``max_k p_fail < eps``;
-   ``least_restrictive``: filter the nominal's next action with ``Q(z, a_nom) > q_eps``;
+   ``least_restrictive``: filter the nominal's next action with ``Q(z, a_nom) > q_eps``; a nominal action
+   outside the training actions' envelope is a fault like a NaN;
 4. execute a queued / certified action, or the fallback.
 
 **Fails closed**: a missing modality, a NaN, a shape mismatch, an empty chunk or any exception inside the
@@ -22,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -133,7 +136,42 @@ def check_shield_folder(folder: str | Path) -> dict:
 
 
 class ShieldInputError(ValueError):
-    """The observation cannot be checked by the shield (missing modality, NaN, wrong shape)."""
+    """The observation cannot be checked by the shield (missing modality, NaN, wrong shape or dtype, a value
+    outside the world model's training envelope)."""
+
+
+class NominalFaultError(ValueError):
+    """The nominal policy's output cannot be certified (NaN, malformed, outside the training actions' envelope)."""
+
+
+def training_envelope(stats: dict, keys, margin: float | None) -> dict[str, tuple[Tensor, Tensor]]:
+    """``{key: (low, high)}``: the training data's per-channel ``[min, max]`` widened by ``margin`` times its
+    width (at least 1e-3), for every key of ``keys`` the statistics cover; ``margin=None``: no envelope."""
+    out: dict[str, tuple[Tensor, Tensor]] = {}
+    if margin is None:
+        return out
+    for key in keys:
+        entry = (stats or {}).get(key) or {}
+        if "min" not in entry or "max" not in entry:
+            continue
+        lo = torch.as_tensor(entry["min"], dtype=torch.float32).cpu()
+        hi = torch.as_tensor(entry["max"], dtype=torch.float32).cpu()
+        width = (hi - lo).clamp_min(1e-3)
+        out[key] = (lo - margin * width, hi + margin * width)
+    return out
+
+
+def check_envelope(key: str, value: Tensor, envelope: tuple[Tensor, Tensor], what: str,
+                   error: type[ValueError] = ShieldInputError) -> None:
+    """Raise ``error`` naming ``key`` when ``value [B, ...]`` leaves ``envelope``."""
+    lo, hi = (b.to(value.device) for b in envelope)
+    outside = (value < lo) | (value > hi)
+    if outside.any():
+        raise error(
+            f"{what} {key} outside the range the world model was trained on: values in "
+            f"[{float(value.min()):.4g}, {float(value.max()):.4g}], allowed [{float(lo.min()):.4g}, {float(hi.max()):.4g}]"
+            " (training min/max widened by envelope_margin)"
+        )
 
 
 class SafetyShieldPolicy(PreTrainedPolicy):
@@ -156,6 +194,9 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             self._load_hj(Path(config.hj_path), device)
         self._check_compatible()
         self.action_dim = int(self.wm.action_feature.shape[0])
+        stats = self._wm_normalizer.stats
+        self._envelope = training_envelope(stats, self.required_inputs, config.envelope_margin)
+        self._action_envelope = training_envelope(stats, [ACTION], config.envelope_margin).get(ACTION)
         # Features of the wrapped policy, as lerobot-eval / make_policy expect them.
         config.input_features = {**self.wm.input_features, **self.nominal.config.input_features}
         config.output_features = dict(self.nominal.config.output_features)
@@ -206,8 +247,13 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             if not isinstance(value, Tensor) or tuple(value.shape[1:]) != shape:
                 got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
                 raise ShieldInputError(f"shape mismatch for {key}: got {got}, expected [B, {', '.join(map(str, shape))}]")
+            if value.dtype != torch.float32:
+                raise ShieldInputError(f"{key} has dtype {value.dtype}, expected torch.float32 (LeRobot's "
+                                       "preprocessed observations: images in [0, 1], states in env units)")
             if not torch.isfinite(value).all():
                 raise ShieldInputError(f"non-finite values in {key}")
+            if key in self._envelope:
+                check_envelope(key, value, self._envelope[key], "observation")
             sizes.add(value.shape[0])
         if len(sizes) != 1:
             raise ShieldInputError(f"inconsistent batch sizes {sorted(sizes)}")
@@ -267,7 +313,9 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             batch_size = self._check_observation(batch)
             action, info = self._decide(batch, batch_size, info)
         except Exception as err:  # fail closed: fallback for every env, forget latent and queue
-            reason = f"{'invalid observation' if isinstance(err, ShieldInputError) else 'internal error'}: {err}"
+            kind = ("invalid observation" if isinstance(err, ShieldInputError)
+                    else "nominal fault" if isinstance(err, NominalFaultError) else "internal error")
+            reason = f"{kind}: {type(err).__name__ + ': ' if kind == 'internal error' else ''}{err}"
             logger.warning("safety_shield: %s -> fallback", reason)
             features = None
             action, degraded = self._fallback(batch_size, features)
@@ -308,9 +356,14 @@ class SafetyShieldPolicy(PreTrainedPolicy):
         if replan.any():
             chunk_env = self.nominal_post(self.chunker.chunk(nom_in)).cpu()
             if chunk_env.dim() != 3 or chunk_env.shape[1] == 0 or chunk_env.shape[0] != batch_size:
-                raise ValueError(f"empty or malformed nominal chunk {tuple(chunk_env.shape)}")
+                raise NominalFaultError(f"empty or malformed nominal chunk {tuple(chunk_env.shape)}")
             if not torch.isfinite(chunk_env).all():
-                raise ValueError("the nominal chunk contains NaN/inf")
+                raise NominalFaultError("the nominal chunk contains NaN/inf")
+            if chunk_env.shape[-1] != self.action_dim:
+                raise NominalFaultError(f"the nominal chunk has actions of size {chunk_env.shape[-1]}, "
+                                        f"expected {self.action_dim}")
+            if self._action_envelope is not None:
+                check_envelope(ACTION, chunk_env, self._action_envelope, "nominal", NominalFaultError)
             scores = chunk_max_failure_probability(
                 self.wm.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
                 cfg.action_stride, cfg.rollout_horizon,
@@ -324,7 +377,9 @@ class SafetyShieldPolicy(PreTrainedPolicy):
                     self._queue_len[b] = self._queue_fill[b] = n
                     reasons[b] = "accepted"
                 else:
-                    reasons[b] = f"max_p_fail {float(verdict.max_p_fail[b]):.3f} >= eps {cfg.eps:.3f}"
+                    p = float(verdict.max_p_fail[b])
+                    reasons[b] = (f"max_p_fail {p:.3f} >= eps {cfg.eps:.3f}" if math.isfinite(p) else
+                                  "non-finite predicted failure probability (the world-model rollout is NaN/inf)")
         have = self._queue_len > 0
         fallback, degraded = self._fallback(batch_size, latent) if (~have).any() else (None, None)
         action = torch.empty(batch_size, self.action_dim)
@@ -342,6 +397,11 @@ class SafetyShieldPolicy(PreTrainedPolicy):
 
     def _decide_least_restrictive(self, nom_in, features, batch_size: int, info: dict) -> tuple[Tensor, dict]:
         nominal_env = self.nominal_post(self.nominal.select_action(nom_in)).cpu()
+        if nominal_env.shape != (batch_size, self.action_dim) or not torch.isfinite(nominal_env).all():
+            raise NominalFaultError(f"malformed nominal action {tuple(nominal_env.shape)} (expected [{batch_size}, "
+                                    f"{self.action_dim}], finite)")
+        if self._action_envelope is not None:
+            check_envelope(ACTION, nominal_env, self._action_envelope, "nominal", NominalFaultError)
         decision = self.hj.decide(features, self._to_wm(nominal_env), self.config.q_eps)
         action = torch.where(decision.intervened[:, None].cpu(), self._from_wm(decision.action).cpu(), nominal_env)
         info.update(intervened=decision.intervened.tolist(), reason=[str(r) for r in decision.reason],
