@@ -1,0 +1,1 @@
+"""The ``rice_demonstrator`` policy type (see its configuration / modeling / processor modules)."""
