@@ -123,7 +123,7 @@ class RiceOperator:
         if self.mode == "operator":
             self.noise += -0.1 * self.noise + np.sqrt(0.2) * self.rng.normal(size=5)
             action[:3] = 0.03 * self.noise[:3]
-            action[4:6] = 0.03 * self.noise[3:]
+            action[4:6] = 0.01 * self.noise[3:]
         return np.clip(action, -1.0, 1.0)
 
 

@@ -12,7 +12,7 @@ bottle**; tests check that the frames are equal pixel for pixel.
 
 Tilting about the approach axis (action ``rx > 0``: the bottle's top toward world ``-y``, over the plate)
 past the pour angle lets grains out; they fall and land on the plate (or the table) and stay there, drawn as
-small spheres (mocap bodies, hidden while inside the bottle).
+small boxes (mocap bodies, hidden while inside the bottle).
 
 Cameras: ``rgb`` is a fixed camera beside the plate looking at the plate and the bottle (fixed, so that the
 plate is a fixed image region, :meth:`RicePouringGymEnv.plate_region`, and every landed grain is in view);
@@ -98,6 +98,9 @@ class RiceSceneParams:
 
 
 DEFAULT_SCENE = RiceSceneParams()
+# The camera sees the whole arm: its visual meshes decimated on an 8 mm grid (the FR3 default is 4 mm) look the
+# same at 64-128 px and render faster.
+DEFAULT_SCENE_CONFIG = SceneConfig(mesh_cell=0.008)
 # TCP orientation with the bottle upright: hand x = world down (bottle axis toward its bottom), hand y = world y
 # (finger closing direction), hand z = world +x (approach).
 HOLD_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -115,8 +118,7 @@ def gripper_command(rice: RiceParams = DEFAULT_RICE) -> float:
 
 def _build_task(p: RiceSceneParams, rice: RiceParams):
     def build(spec: mujoco.MjSpec, hand) -> None:
-        spec.visual.quality.numslices = 16  # the grains are a few pixels wide: coarse spheres render faster
-        spec.visual.quality.numstacks = 8
+        spec.visual.quality.numslices = 16  # coarser cylinders (bottle, plate): still round at 128 px
         world = spec.worldbody
         cx, cy = p.plate_center
         vis = {"contype": 0, "conaffinity": 0, "group": 1}
@@ -151,7 +153,8 @@ def _build_task(p: RiceSceneParams, rice: RiceParams):
         mat.specular, mat.shininess, mat.reflectance = 0.0, 0.0, 0.0
         for i in range(rice.n_full):
             grain = world.add_body(name=f"grain{i}", mocap=True, pos=[0, 0, -5.0])
-            grain.add_geom(name=f"grain{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[rice.grain_radius, 0, 0],
+            grain.add_geom(name=f"grain{i}", type=mujoco.mjtGeom.mjGEOM_BOX,  # 12 triangles: cheap to draw
+                           size=[rice.grain_radius, rice.grain_half_width, rice.grain_half_width],
                            material="rice", contype=0, conaffinity=0, group=_HIDDEN_GROUP)
 
     return build
@@ -194,7 +197,7 @@ class RicePouringGymEnv(gym.Env):
         self._max_episode_steps = int(episode_length)  # read by lerobot-eval
         self.render_mode = render_mode
         camera = CameraMount(CAMERA, p.camera_pos, look_at(p.camera_pos, p.camera_target), p.camera_fovy, "")
-        self.sim = FR3Scene(_build_task(p, self.rice), cameras=(camera,), config=scene_config)
+        self.sim = FR3Scene(_build_task(p, self.rice), cameras=(camera,), config=scene_config or DEFAULT_SCENE_CONFIG)
         self.controller = EndEffectorController(self.sim)
         self.dt = 1.0 / self.sim.config.control_hz
         m = self.sim.model
@@ -303,6 +306,7 @@ class RicePouringGymEnv(gym.Env):
         m = self.sim.model
         m.geom_group[self._grain_geoms] = _HIDDEN_GROUP
         self.sim.data.mocap_pos[self._grain_mocap] = [0.0, 0.0, -5.0]
+        self.sim.data.mocap_quat[self._grain_mocap] = [1.0, 0.0, 0.0, 0.0]
         mujoco.mj_forward(m, self.sim.data)
         self._max_tilt = np.degrees(self.tilt())
         self._mouth_prev = self.mouth_lip()
@@ -357,6 +361,8 @@ class RicePouringGymEnv(gym.Env):
             for _ in range(n):
                 offset = r.lip_spread * r.neck_radius * rng.uniform(-1.0, 1.0)
                 start = lip + offset * side + 1.2 * r.grain_radius * axis
+                yaw = rng.uniform(0.0, np.pi)
+                self.sim.data.mocap_quat[self._grain_mocap[self.grains.count]] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
                 self.grains.launch(start, lip_velocity + speed * axis, t - rng.uniform(0.0, self.dt))
         if self.grains.count:
             k = self.grains.count

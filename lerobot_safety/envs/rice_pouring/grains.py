@@ -1,7 +1,7 @@
 """Analytic rice model of the Rice Pouring task: fill level from tilt, weir outflow, ballistic grains, landing.
 
 Real granular particles are too slow in MuJoCo beyond about 50 grains (``SIM_NOTES.md``), so the rice is a
-model, stepped once per control step, and only the grains that left the bottle are drawn (mocap spheres).
+model, stepped once per control step, and only the grains that left the bottle are drawn (mocap bodies: small boxes with a random yaw).
 
 **Bottle profile.** The bottle is axisymmetric; the model works in its *tilt plane* (the plane of the
 bottle axis and gravity), where the interior is the polygon of :meth:`RiceParams.profile`: a body of
@@ -27,7 +27,7 @@ tilt and with fill. Whole grains are emitted as the fractional outflow accumulat
 
 **Falling grains.** Each emitted grain starts at the lower lip (spread across the mouth) with the mouth's
 velocity plus the outflow speed ``sqrt(2 g H)`` along the bottle axis, falls ballistically (no drag) and
-lands where its parabola meets the plate top (inside the plate), the stand around it or the table. Landed grains spread
+lands (lying on its side) where its parabola meets the plate top (inside the plate), the stand around it or the table. Landed grains spread
 out: a grain settles on the free cell of a hexagonal lattice of spacing ``cell`` nearest to its impact
 point (on the plate, or off it), so landed grains never overlap and each stays visible.
 """
@@ -57,7 +57,8 @@ class RiceParams:
     wall: float = 0.002
     weir_coefficient: float = 0.6  # discharge coefficient of a sharp-crested weir
     max_rate: float = 45.0  # grains / s through the mouth
-    grain_radius: float = 0.0045  # drawn sphere
+    grain_radius: float = 0.0045  # half length of a drawn grain (a box, like a plump rice grain)
+    grain_half_width: float = 0.003  # its half width and half height
     cell: float = 0.02  # landing lattice spacing (over 4 grain radii: landed grains stay apart in the image)
     lip_spread: float = 0.8  # emitted grains start uniformly within this fraction of the mouth width
 
@@ -303,7 +304,7 @@ class GrainField:
 
     def launch(self, p0: np.ndarray, v0: np.ndarray, t: float) -> None:
         """A grain leaves the mouth at ``p0`` with velocity ``v0`` at time ``t``."""
-        r = self.p.grain_radius
+        r = self.p.grain_half_width  # a grain rests on its side
         land_z = self.landing.surface(p0[:2])
         t_hit = landing_time(p0, v0, land_z + r)
         impact = ballistic(p0[None], v0[None], np.array([t_hit]))[0]
