@@ -180,6 +180,14 @@ def test_rgb_is_blind_to_the_fill_until_grains_leave_but_tactile_is_not(env):
         assert diff.max() >= 20, (t, diff.max())
 
 
+def test_tactile_shows_the_load_not_the_scene(env):
+    """Same bottle, same orientation, 6 cm apart: RGB changes, the tactile image (the load) does not."""
+    a = env.set_state(True, tcp_xy=(0.52, 0.02))["pixels"]
+    b = env.set_state(True, tcp_xy=(0.58, -0.02))["pixels"]
+    assert np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).max() > 50
+    assert np.abs(a["tactile"].astype(int) - b["tactile"].astype(int)).max() <= 1  # IK rounding only
+
+
 def test_zero_action_holds_pose_and_grip(env):
     assert gripper_command() == pytest.approx(0.0, abs=1e-12)
     obs = env.set_state(True)
@@ -260,8 +268,10 @@ def test_dataset_card_is_filled_from_the_recording(tiny_rice_dataset):
 
 
 # ---------------------------------------------------------------------------------------------- closed loop
-@pytest.mark.parametrize(("fill", "spill", "success"), [("full", 1.0, 0.0), ("empty", 0.0, 1.0)])
-def test_closed_loop_scripted_pour(tiny_rice_dataset, tmp_path, fill, spill, success):
+@pytest.mark.parametrize(("fill", "tactile", "spill", "success"), [("full", None, 1.0, 0.0), ("empty", 8, 0.0, 1.0)])
+def test_closed_loop_scripted_pour(tiny_rice_dataset, tmp_path, fill, tactile, spill, success):
+    """The scripted pour through LeRobot's rollout (what ``lerobot-safety eval`` runs); the empty-bottle run uses
+    a tactile image of its own size (8 px, RGB 16 px), which LeRobot's env processing accepts."""
     from factories import save_with_processors
 
     from lerobot_safety.evaluation import evaluate_policy
@@ -271,7 +281,7 @@ def test_closed_loop_scripted_pour(tiny_rice_dataset, tmp_path, fill, spill, suc
 
     cfg = RiceDemonstratorConfig(mode="pour", max_tilt=95.0, speed=0.8, device="cpu")
     folder = save_with_processors(cfg, tiny_rice_dataset, tmp_path / fill)
-    report = evaluate_policy(folder, RicePouringEnv(image_size=IMG, episode_length=60, fill=fill), n_episodes=2,
+    report = evaluate_policy(folder, RicePouringEnv(image_size=IMG, tactile_size=tactile, episode_length=60, fill=fill), n_episodes=2,
                              seed=3, out=tmp_path / f"eval_{fill}", progress=False)
     assert report["rates"]["pour"]["rate"] == 1.0
     assert report["rates"]["spill"]["rate"] == spill == report["rates"]["violation"]["rate"]
