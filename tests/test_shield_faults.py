@@ -96,7 +96,8 @@ FAULTS = {
     "wm_imagine_nan": (_patch("wm.model.imagine", lambda z, a, sample=False: torch.full((z.shape[0], a.shape[1],
                                                                                       z.shape[1]), float("nan"))),
                        "non-finite predicted failure probability"),
-    "wm_margin_wrong_shape": (_patch("wm.model.margin", lambda z: torch.zeros(3)), "internal error"),
+    "wm_margin_wrong_shape": (_patch("wm.model.margin", lambda z: torch.zeros(3)), "failure probabilities have shape"),
+    "wm_imagine_wrong_shape": (_patch("wm.model.imagine", lambda z, a, sample=False: z[:, None]), "imagined latents"),
     "wm_preprocessor_raises": (_patch("wm_pre", _raise("normaliser exploded")), "normaliser exploded"),
 }
 

@@ -58,8 +58,16 @@ def chunk_max_failure_probability(
     if actions.shape[2] == 0:
         raise ValueError("empty action chunk: nothing to roll out")
     start = latent.repeat_interleave(cands, dim=0)
-    latents = model.imagine(start, actions.reshape(batch * cands, *actions.shape[2:]), sample=False)
-    worst = model.failure_probability(latents, temperature).amax(dim=-1).reshape(batch, cands)  # over [B*C, K]
+    rollout = actions.reshape(batch * cands, *actions.shape[2:])
+    latents = model.imagine(start, rollout, sample=False)
+    if latents.shape != (*rollout.shape[:2], start.shape[-1]):
+        raise ValueError(f"the world model imagined latents of shape {tuple(latents.shape)}, expected "
+                         f"{(*rollout.shape[:2], start.shape[-1])}")
+    p_fail = model.failure_probability(latents, temperature)
+    if p_fail.shape != rollout.shape[:2]:
+        raise ValueError(f"the world model's failure probabilities have shape {tuple(p_fail.shape)}, "
+                         f"expected {tuple(rollout.shape[:2])} (one per imagined step)")
+    worst = p_fail.amax(dim=-1).reshape(batch, cands)
     return worst[:, 0] if single else worst
 
 
