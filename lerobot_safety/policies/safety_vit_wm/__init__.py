@@ -1,0 +1,1 @@
+"""The ``safety_vit_wm`` policy type (see its configuration / modeling / processor modules)."""
