@@ -137,6 +137,23 @@ def test_adaln_block_with_zero_modulation_is_the_standard_pre_ln_block():
         assert (block(x, cond, mask) - block(x, -cond, mask)).abs().max() > 1e-2
 
 
+def test_newest_frame_shortcut_equals_the_full_causal_forward():
+    torch.manual_seed(0)
+    model = tiny_core(True)
+    for p in model.parameters():  # non-zero modulation
+        p.data.normal_(0, 0.3)
+    data = synthetic_episodes(8, seed=3)
+    args = (data["tokens"][:, :H], data["states"][:, :H], data["actions"][:, :H], data["tactile"])
+    with torch.no_grad():
+        full_t, full_s = model.dynamics(*args)
+        last_t, last_s = model.dynamics(*args, last_only=True)
+        # causal frame mask: the first frames' predictions do not depend on later frames
+        early_t, _ = model.dynamics(*(x[:, :2] for x in args[:3]), data["tactile"])
+    torch.testing.assert_close(last_t, full_t[:, -1:], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(last_s, full_s[:, -1:], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(early_t, full_t[:, :2], rtol=1e-5, atol=1e-5)
+
+
 def test_causal_frame_mask_by_hand():
     m = causal_frame_mask(2, 2)  # tokens of frame 0 must not see frame 1
     assert m.tolist() == [[False, False, True, True], [False, False, True, True], [False] * 4, [False] * 4]
@@ -169,6 +186,9 @@ def test_protocol_adapter_latent_is_a_complete_state():
     model.reset_ema()
     enc = {"rgb": ConvPatchAutoencoder((3, 16, 16), 8, E, 4), "tactile": ConvPatchAutoencoder((3, 16, 16), 8, T, 4)}
     wm = ViTLatentWorldModel(model, enc, {"rgb": (3, 16, 16), "tactile": (3, 16, 16)})
+    with pytest.raises(RuntimeError, match="never trained"):  # fails closed: no margin from an untrained head
+        wm.margin(torch.zeros(1, wm.latent_dim))
+    model.failure_head_steps += 1
     assert wm.input_modalities == ("rgb", "tactile", "state") and wm.reconstruction_targets == ("rgb",)
     obs = {"rgb": torch.rand(2, 5, 3, 16, 16), "tactile": torch.rand(2, 5, 3, 16, 16), "state": torch.randn(2, 5, S)}
     actions = torch.randn(2, 5, A)
@@ -391,6 +411,11 @@ def test_stock_lerobot_train_phases_then_shield_and_diagnostics(pour_dataset, tm
     latent = model.filter_step(None, obs, None)
     p = chunk_max_failure_probability(model, latent, torch.zeros(2, 16, 2), action_stride=model.frame_skip)
     assert p.shape == (2,) and bool(((p >= 0) & (p <= 1)).all())
+    assert int(model.model.failure_head_steps) == 6  # the failure_head run's optimiser steps
+    # the world_model phase's checkpoint has no trained classifier: it refuses to give a failure margin
+    without_head = load_world_model(tmp_path / "world_model" / final).model
+    with pytest.raises(RuntimeError, match="never trained"):
+        chunk_max_failure_probability(without_head, without_head.filter_step(None, obs, None), torch.zeros(2, 16, 2))
     # missing weights are an error
     broken = tmp_path / "broken"
     broken.mkdir()

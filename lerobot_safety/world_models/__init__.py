@@ -2,6 +2,8 @@
 
 * :mod:`lerobot_safety.world_models.rssm`: the DreamerV3-style RSSM with a failure-margin head
   (Thermal Unicycle, Wax Melting), wrapped by the ``safety_rssm`` policy type.
+* :mod:`lerobot_safety.world_models.vit`: the DINO-WM-style ViT token world model with tactile AdaLN
+  conditioning and a failure classifier (Rice Pouring), wrapped by the ``safety_vit_wm`` policy type.
 """
 
 from lerobot_safety.world_models.rssm import (

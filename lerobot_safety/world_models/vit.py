@@ -146,13 +146,23 @@ class AdaLNBlock(nn.Module):
         nn.init.zeros_(self.modulation[1].weight)
         nn.init.zeros_(self.modulation[1].bias)
 
-    def forward(self, x: Tensor, cond: Tensor, attn_mask: Tensor | None = None) -> Tensor:
+    def modulate(self, cond: Tensor) -> Tensor:
+        """The six modulation vectors of ``cond``, ``[B, 1 or T, 6 * dim]`` (constant over a rollout)."""
         mod = self.modulation(cond)
-        if mod.dim() == 2:
-            mod = mod[:, None]
-        b1, s1, g1, b2, s2, g2 = mod.chunk(6, dim=-1)
+        return mod[:, None] if mod.dim() == 2 else mod
+
+    def forward(self, x: Tensor, cond: Tensor | None, attn_mask: Tensor | None = None, *,
+                mod: Tensor | None = None, last: int | None = None) -> Tensor:
+        """``x [B, L, dim]`` -> ``[B, L, dim]``; ``mod`` = :meth:`modulate` of ``cond`` if precomputed.
+        ``last=n``: only the outputs of the last ``n`` tokens (which must see every token: the newest frame
+        under a causal frame mask), for imagination."""
+        b1, s1, g1, b2, s2, g2 = (self.modulate(cond) if mod is None else mod).chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
-        x = x + (1 + g1) * self.self_attn(h, h, h, attn_mask=attn_mask, need_weights=False)[0]
+        if last is not None:
+            x, q, attn_mask = x[:, -last:], h[:, -last:], None
+        else:
+            q = h
+        x = x + (1 + g1) * self.self_attn(q, h, h, attn_mask=attn_mask, need_weights=False)[0]
         h = self.norm2(x) * (1 + s2) + b2
         return x + (1 + g2) * self.linear2(F.gelu(self.linear1(h)))
 
@@ -202,19 +212,28 @@ class Dynamics(nn.Module):
         """``c = P(tac)`` ``[B, tactile_embed_dim]``; zeros in, i.e. ``P(0)``, for the RGB-only variant."""
         return self.tactile_proj(tactile if self.config.use_tactile else torch.zeros_like(tactile))
 
-    def forward(self, tokens: Tensor, states: Tensor, actions: Tensor, tactile: Tensor) -> tuple[Tensor, Tensor]:
+    def modulations(self, tactile: Tensor) -> list[Tensor]:
+        """Per block the AdaLN modulation of the tactile feature (computed once per rollout)."""
+        cond = self.tactile_vector(tactile)
+        return [block.modulate(cond) for block in self.blocks]
+
+    def forward(self, tokens: Tensor, states: Tensor, actions: Tensor, tactile: Tensor | None,
+                mods: list[Tensor] | None = None, last_only: bool = False) -> tuple[Tensor, Tensor]:
         """Next-frame predictions: ``tokens [B, F, N, E]``, ``states [B, F, S]``, ``actions [B, F, A]`` (the
-        action after each frame), ``tactile [B, T]`` with ``F <= H`` -> ``([B, F, N, E], [B, F, S])``."""
+        action after each frame), ``tactile [B, T]`` (or its precomputed :meth:`modulations`) with ``F <= H``
+        -> ``([B, F, N, E], [B, F, S])``; ``last_only``: the newest frame's prediction only (``F`` = 1 out)."""
         b, f, n, _ = tokens.shape
         c = self.config
         per_frame = torch.cat([self.state_encoder(states), self.action_encoder(actions)], -1)  # [B, F, se+ae]
         x = torch.cat([tokens, per_frame[:, :, None].expand(b, f, n, per_frame.shape[-1])], -1)
         x = self.in_proj(x.reshape(b, f * n, -1)) + self.pos_embed[: f * n]
-        cond = self.tactile_vector(tactile)
+        mods = self.modulations(tactile) if mods is None else mods
         mask = self.mask[: f * n, : f * n]
-        for block in self.blocks:
-            x = block(x, cond, mask)
-        x = self.out_norm(x).reshape(b, f, n, c.predictor_dim)
+        for i, (block, mod) in enumerate(zip(self.blocks, mods, strict=True)):
+            final = last_only and i == len(self.blocks) - 1
+            x = block(x, None, mask, mod=mod, last=n if final else None)
+        f_out = 1 if last_only else f
+        x = self.out_norm(x).reshape(b, f_out, n, c.predictor_dim)
         return self.token_head(x), self.state_head(x.mean(2))
 
 
@@ -232,6 +251,8 @@ class ViTWorldModel(nn.Module):
         self.classifier = nn.Sequential(
             nn.Linear(c.token_dim + c.tactile_embed_dim, c.classifier_hidden), nn.GELU(),
             nn.Linear(c.classifier_hidden, c.classifier_hidden), nn.GELU(), nn.Linear(c.classifier_hidden, 1))
+        # optimiser steps the classifier has had (saved): a checkpoint whose head never trained has no margin
+        self.register_buffer("failure_head_steps", torch.zeros((), dtype=torch.long))
 
     # ---------------------------------------------------------------- EMA
     @property
@@ -252,27 +273,28 @@ class ViTWorldModel(nn.Module):
 
     # ---------------------------------------------------------------- prediction
     def step(self, tokens: Tensor, states: Tensor, past_actions: Tensor, tactile: Tensor, action: Tensor,
-             dynamics: Dynamics | None = None) -> tuple[Tensor, Tensor, Tensor]:
+             dynamics: Dynamics | None = None, mods: list[Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """One open-loop step of a history (``tokens [B, H, N, E]``, ``states [B, H, S]``, the ``H-1``
         actions between its frames ``[B, H-1, A]``) under ``action [B, A]``: the shifted history."""
         dyn = dynamics or self.rollout_dynamics
         actions = torch.cat([past_actions, action[:, None]], 1)
-        next_tokens, next_states = dyn(tokens, states, actions, tactile)
-        return (torch.cat([tokens[:, 1:], next_tokens[:, -1:]], 1), torch.cat([states[:, 1:], next_states[:, -1:]], 1),
-                actions[:, 1:])
+        next_tokens, next_states = dyn(tokens, states, actions, tactile, mods=mods, last_only=True)
+        return torch.cat([tokens[:, 1:], next_tokens], 1), torch.cat([states[:, 1:], next_states], 1), actions[:, 1:]
 
     def rollout(self, tokens: Tensor, states: Tensor, past_actions: Tensor, tactile: Tensor, actions: Tensor,
                 dynamics: Dynamics | None = None) -> tuple[Tensor, Tensor]:
         """Open loop under ``actions [B, K, A]`` with the tactile feature held fixed: the predicted frames
-        ``([B, K, N, E], [B, K, S])`` and, in :meth:`rollout_histories`, the full histories."""
+        ``([B, K, N, E], [B, K, S])`` (:meth:`rollout_histories` returns the whole histories)."""
         toks, sts, _ = self.rollout_histories(tokens, states, past_actions, tactile, actions, dynamics)
         return toks[:, :, -1], sts[:, :, -1]
 
     def rollout_histories(self, tokens: Tensor, states: Tensor, past_actions: Tensor, tactile: Tensor,
                           actions: Tensor, dynamics: Dynamics | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        dyn = dynamics or self.rollout_dynamics
+        mods = dyn.modulations(tactile)  # the tactile feature is held fixed during the rollout
         out_t, out_s, out_a = [], [], []
         for k in range(actions.shape[1]):
-            tokens, states, past_actions = self.step(tokens, states, past_actions, tactile, actions[:, k], dynamics)
+            tokens, states, past_actions = self.step(tokens, states, past_actions, tactile, actions[:, k], dyn, mods)
             out_t.append(tokens)
             out_s.append(states)
             out_a.append(past_actions)
@@ -348,11 +370,14 @@ class ViTLatentWorldModel(LatentWorldModel):
 
     ``encoders``: ``{modality: module images [N, C, H, W] -> tokens [N, n, e]}`` for ``rgb`` and, when
     ``use_tactile``, ``tactile``. ``state`` is an input (the end-effector state of every frame).
+    ``require_trained_head``: :meth:`margin` raises unless the classifier has had optimiser steps
+    (``ViTWorldModel.failure_head_steps``), so a shield never thresholds an untrained head.
     """
 
     def __init__(self, model: ViTWorldModel, encoders: Mapping[str, nn.Module], image_shapes: Mapping[str, tuple],
-                 rgb: str = "rgb", tactile: str = "tactile", frame_skip: int = 1):
+                 rgb: str = "rgb", tactile: str = "tactile", frame_skip: int = 1, require_trained_head: bool = True):
         c = model.config
+        self.require_trained_head = require_trained_head
         self.model, self.encoders, self.rgb, self.tactile = model, dict(encoders), rgb, tactile
         self.use_tactile = c.use_tactile
         images = (rgb, tactile) if c.use_tactile else (rgb,)
@@ -442,6 +467,9 @@ class ViTLatentWorldModel(LatentWorldModel):
         return self.pack(t, s, a, tac[:, None].expand(-1, actions.shape[1], -1))
 
     def margin(self, latent: Tensor) -> Tensor:
+        if self.require_trained_head and int(self.model.failure_head_steps) == 0:
+            raise RuntimeError("this ViT world model's failure classifier was never trained (no 'failure_head' "
+                               "phase): it has no failure margin")
         toks, _, _, tac = self.unpack(latent)
         return -self.model.failure_logit(toks[..., -1, :, :], tac)
 

@@ -145,9 +145,11 @@ class SafetyViTWMPolicy(PreTrainedPolicy):
                 {"params": action, "lr": cfg.action_encoder_lr}]
 
     def update(self) -> None:
-        """Called by ``lerobot-train`` after each optimiser step: the EMA of the predictor."""
+        """Called by ``lerobot-train`` after each optimiser step: the EMA of the predictor, the head's step count."""
         if self.config.phase == "world_model":
             self.model.update_ema()
+        elif self.config.phase == "failure_head":
+            self.model.failure_head_steps += 1
 
     # ------------------------------------------------------------------ loading (strict)
     @classmethod
