@@ -217,6 +217,13 @@ def test_protocol_adapter_latent_is_a_complete_state():
         logit = model.failure_logit(wm.unpack(imagined)[0][..., -1, :, :], tac[:, None].expand(-1, 4, -1))
     torch.testing.assert_close(wm.failure_probability(imagined), torch.sigmoid(logit))
     assert wm.decode(imagined)["rgb"].shape == (2, 4, 3, 16, 16)
+    # the HJ filter's imagination: one imagine step per transition, composable from the flat latent
+    from lerobot_safety.hj import LatentDynamics
+
+    dyn = LatentDynamics.from_world_model(wm)
+    two = dyn.step(dyn.step(lat[:, 4], future[:, 0]), future[:, 1])
+    torch.testing.assert_close(two, imagined[:, 1])
+    torch.testing.assert_close(dyn.margin(two), wm.margin(imagined[:, 1]))
     emb = wm.encode_modalities({"rgb": obs["rgb"][:, 0], "tactile": obs["tactile"][:, 0]})
     assert emb["rgb"].shape == (2, E) and emb["tactile"].shape == (2, T)
 
