@@ -6,16 +6,16 @@ on a CPU (its patch encoders are trained here). Training is in phases, one ``ler
 run after the first loading the previous run's weights from ``init_from`` (a ``pretrained_model`` folder,
 loaded strictly):
 
-==============  ==============================================  =========================================
-``phase``       what trains (everything else is frozen)         training windows (``k = frame_skip``)
-==============  ==============================================  =========================================
-``encoder``     the ``conv`` patch autoencoders (pixel MSE)     single frames
-``world_model`` state / action / tactile embeddings + predictor ``H + 1`` frames at ``k (-(H-1) .. 1)``
-                (one-step teacher forcing, EMA kept)
-``failure_head`` the failure classifier, on windows the frozen  ``failure_window`` frames at
-                world model imagines (H observed, rest open    ``k (-(H-1) .. failure_window - H)``
-                loop, tactile held fixed), BCE on the labels
-==============  ==============================================  =========================================
+================  ================================================  ======================================
+``phase``         what trains (everything else is frozen)           training windows (``k = frame_skip``)
+================  ================================================  ======================================
+``encoder``       the ``conv`` patch autoencoders (pixel MSE)       single frames
+``world_model``   state / action / tactile embeddings + predictor   ``H + 1`` frames at offsets
+                  (one-step teacher forcing; EMA kept)              ``k * (-(H-1) .. 1)``
+``failure_head``  the failure classifier, on windows the frozen     ``failure_window`` frames at offsets
+                  world model imagines (H observed, the rest open   ``k * (-(H-1) .. failure_window - H)``
+                  loop, tactile held fixed); BCE on the labels
+================  ================================================  ======================================
 
 An encoder is ``"conv"`` (:class:`~lerobot_safety.world_models.vit.ConvPatchAutoencoder`, needs the
 ``encoder`` phase) or a ``transformers`` model id / local folder loaded with ``AutoModel.from_pretrained``
