@@ -105,11 +105,11 @@ def test_binary_auroc_by_hand():
 
 
 def test_tactile_conditioning_beats_rgb_only_on_imagined_failure(trained_cores):
-    test = synthetic_episodes(128, seed=1)
+    test = synthetic_episodes(512, seed=1)  # 512 held-out episodes: the AUROC's standard error is about 0.02
     scores = {k: imagined_auroc(m, test) for k, m in trained_cores.items()}
     tac, rgb = scores[True], scores[False]
     assert tac >= 0.9, scores
-    assert abs(rgb - 0.5) <= 0.1, scores  # no information on b without the tactile stream
+    assert abs(rgb - 0.5) <= 0.08, scores  # no information on b without the tactile stream: chance
     assert tac - rgb >= 0.3, scores
 
 
