@@ -16,11 +16,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 
 import torch
-from bench_shield import build_diffusion, cfg_steps
+from bench_shield import build_diffusion, cfg_steps, timed
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_safety.policies.safety_vit_wm.configuration_safety_vit_wm import CPU_PROFILE, SafetyViTWMConfig
@@ -28,18 +26,6 @@ from lerobot_safety.policies.safety_vit_wm.modeling_safety_vit_wm import SafetyV
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
 
 STATE_DIM, ACTION_DIM, CHUNK = 8, 7, 16
-
-
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """``(median, min)`` ms of ``fn`` (on a shared, loaded CPU the minimum is the less noisy of the two)."""
-    for _ in range(3):
-        fn()
-    samples = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t)
-    return statistics.median(samples) * 1e3, min(samples) * 1e3
 
 
 def build_vit(use_tactile: bool = True) -> SafetyViTWMPolicy:
@@ -86,13 +72,12 @@ def main() -> None:
     c = policy.model.config
     print(f"safety_vit_wm CPU profile ({size}x{size}, {c.num_tokens} tokens x {c.token_dim}, history {c.history}, "
           f"predictor {c.depth} x {c.predictor_dim}), batch 1, {args.threads} thread(s), "
-          f"load average {os.getloadavg()[0]:.1f}; median / min ms:")
-    print(f"  filtering step                               {t_filter[0]:8.3f} / {t_filter[1]:8.3f}")
-    print(f"  MPS decision, 16-step chunk ({steps} WM steps)   {t_decide[0]:8.3f} / {t_decide[1]:8.3f}   "
-          f"(goal <= 20 ms at the median: {'met' if t_decide[0] <= 20 else 'NOT met'})")
-    print(f"  diffusion whole-chunk inference              {t_policy[0]:8.3f} / {t_policy[1]:8.3f}   "
-          f"({cfg_steps(diffusion)} denoising steps)")
-    print(f"  ratio decision / diffusion (medians)         {t_decide[0] / t_policy[0]:8.3f}")
+          f"load average {os.getloadavg()[0]:.1f}; median ms:")
+    print(f"  filtering step                               {t_filter:8.3f}")
+    print(f"  MPS decision, 16-step chunk ({steps} WM steps)   {t_decide:8.3f}   "
+          f"(goal <= 20 ms: {'met' if t_decide <= 20 else 'NOT met'})")
+    print(f"  diffusion whole-chunk inference              {t_policy:8.3f}   ({cfg_steps(diffusion)} denoising steps)")
+    print(f"  ratio decision / diffusion                   {t_decide / t_policy:8.3f}")
 
 if __name__ == "__main__":
     main()

@@ -8,8 +8,10 @@ the model built from its config and raises :class:`CheckpointMismatchError` nami
 
 from __future__ import annotations
 
+import contextvars
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors import safe_open
@@ -62,3 +64,36 @@ def check_safetensors_file(module: torch.nn.Module, file: str | Path) -> None:
     problem = mismatch_report(_shapes(module.state_dict()), found)
     if problem:
         raise CheckpointMismatchError(f"{file} does not match the model built from its config: {problem}")
+
+
+_LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("lerobot_safety_loading", default=False)
+
+
+class StrictPretrainedLoading:
+    """Mixin for a ``PreTrainedPolicy`` subclass (list it first): ``from_pretrained`` loads the safetensors
+    strictly (:func:`load_state_dict_strict`, whatever LeRobot's ``strict`` says) and, while it builds the
+    model, :meth:`loading_pretrained` is True, so a constructor can skip work the checkpoint's weights
+    replace (e.g. initialising from another run)."""
+
+    loads_strictly = True
+
+    @staticmethod
+    def loading_pretrained() -> bool:
+        return _LOADING_PRETRAINED.get()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: Any, *args: Any, **kwargs: Any) -> Any:
+        token = _LOADING_PRETRAINED.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        finally:
+            _LOADING_PRETRAINED.reset(token)
+
+    @classmethod
+    def _load_as_safetensor(cls, model: torch.nn.Module, model_file: str, map_location: str, strict: bool) -> Any:
+        from lerobot.utils.device_utils import resolve_safetensors_device
+        from safetensors.torch import load_file
+
+        state = load_file(model_file, device=resolve_safetensors_device(map_location))
+        load_state_dict_strict(model, state, f"{getattr(cls, 'name', cls.__name__)} checkpoint {model_file}")
+        return model

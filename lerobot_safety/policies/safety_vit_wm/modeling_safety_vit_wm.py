@@ -8,7 +8,6 @@ raises; shields use :attr:`SafetyViTWMPolicy.world_model` (the world-model proto
 
 from __future__ import annotations
 
-import contextvars
 import logging
 from dataclasses import fields
 from pathlib import Path
@@ -17,11 +16,14 @@ from typing import Any
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
-from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
-from lerobot_safety.checkpoints import CheckpointMismatchError, load_state_dict_strict
+from lerobot_safety.checkpoints import (
+    CheckpointMismatchError,
+    StrictPretrainedLoading,
+    load_state_dict_strict,
+)
 from lerobot_safety.data.splits import split_episodes
 from lerobot_safety.policies.safety_rssm.modeling_safety_rssm import WorldModelIsNotAPolicyError
 from lerobot_safety.world_models.base import STATE_MODALITY, modality_key
@@ -37,9 +39,6 @@ from .configuration_safety_vit_wm import CONV_ENCODER, SafetyViTWMConfig
 
 logger = logging.getLogger(__name__)
 
-_LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("safety_vit_wm_loading", default=False)
-
-
 def build_encoder(spec: str, image_shape: tuple[int, ...], config: SafetyViTWMConfig) -> nn.Module:
     """A ``conv`` patch autoencoder or a ``transformers`` backbone (Hub id or local folder)."""
     if spec == CONV_ENCODER:
@@ -47,12 +46,12 @@ def build_encoder(spec: str, image_shape: tuple[int, ...], config: SafetyViTWMCo
     return HubPatchEncoder(spec, image_size=config.hub_image_size)
 
 
-class SafetyViTWMPolicy(PreTrainedPolicy):
-    """Frozen patch encoders + :class:`ViTWorldModel`; ``world_model`` is the protocol view."""
+class SafetyViTWMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
+    """Frozen patch encoders + :class:`ViTWorldModel`; ``world_model`` is the protocol view. Loading is
+    strict (:class:`~lerobot_safety.checkpoints.StrictPretrainedLoading`)."""
 
     config_class = SafetyViTWMConfig
     name = "safety_vit_wm"
-    loads_strictly = True
 
     def __init__(self, config: SafetyViTWMConfig, dataset_stats: Any = None, dataset_meta: Any = None,
                  **kwargs: Any):
@@ -89,7 +88,7 @@ class SafetyViTWMPolicy(PreTrainedPolicy):
                                                                 "val": config.val_fraction}, seed=config.split_seed)["val"]
         self.register_buffer("_val_episodes", torch.as_tensor(config.val_episodes or [], dtype=torch.long),
                              persistent=False)
-        if not _LOADING_PRETRAINED.get():
+        if not self.loading_pretrained():
             self._init_from_previous_phase()
         self._freeze_for_phase()
 
@@ -150,21 +149,6 @@ class SafetyViTWMPolicy(PreTrainedPolicy):
             self.model.update_ema()
         elif self.config.phase == "failure_head":
             self.model.failure_head_steps += 1
-
-    # ------------------------------------------------------------------ loading (strict)
-    @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *args: Any, **kwargs: Any) -> SafetyViTWMPolicy:
-        token = _LOADING_PRETRAINED.set(True)
-        try:
-            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
-        finally:
-            _LOADING_PRETRAINED.reset(token)
-
-    @classmethod
-    def _load_as_safetensor(cls, model: SafetyViTWMPolicy, model_file: str, map_location: str, strict: bool):
-        state = load_file(model_file, device=resolve_safetensors_device(map_location))
-        load_state_dict_strict(model, state, f"safety_vit_wm checkpoint {model_file}")
-        return model
 
     # ------------------------------------------------------------------ LeRobot API
     def reset(self) -> None:
