@@ -13,12 +13,14 @@ weights file our models save is listed with its sha256 in ``weights_manifest.jso
 
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import json
 import os
 import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
@@ -148,3 +150,41 @@ def check_safetensors_file(module: torch.nn.Module, file: str | Path) -> None:
     problem = mismatch_report(_shapes(module.state_dict()), found)
     if problem:
         raise CheckpointMismatchError(f"{file} does not match the model built from its config: {problem}")
+
+
+_LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("lerobot_safety_loading", default=False)
+
+
+class StrictPretrainedLoading:
+    """Mixin for a ``PreTrainedPolicy`` subclass (list it first): ``from_pretrained`` loads the safetensors
+    strictly (:func:`load_state_dict_strict`, whatever LeRobot's ``strict`` says) after checking them against
+    the ``weights_manifest.json`` that ``save_pretrained`` writes (:func:`load_safetensors`); while it builds
+    the model, :meth:`loading_pretrained` is True, so a constructor can skip work the checkpoint's weights
+    replace (e.g. dataset statistics, initialising from another run)."""
+
+    loads_strictly = True
+
+    @staticmethod
+    def loading_pretrained() -> bool:
+        return _LOADING_PRETRAINED.get()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: Any, *args: Any, **kwargs: Any) -> Any:
+        token = _LOADING_PRETRAINED.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        finally:
+            _LOADING_PRETRAINED.reset(token)
+
+    @classmethod
+    def _load_as_safetensor(cls, model: torch.nn.Module, model_file: str, map_location: str, strict: bool) -> Any:
+        from lerobot.utils.device_utils import resolve_safetensors_device
+
+        state = load_safetensors(model_file, device=resolve_safetensors_device(map_location))
+        load_state_dict_strict(model, state, f"{getattr(cls, 'name', cls.__name__)} checkpoint {model_file}")
+        return model
+
+    def _save_pretrained(self, save_directory: Any, *args: Any, **kwargs: Any) -> None:
+        """LeRobot's save, plus the sha256 of the weights (``weights_manifest.json``), checked on load."""
+        super()._save_pretrained(save_directory, *args, **kwargs)
+        write_weights_manifest(save_directory)

@@ -9,7 +9,7 @@ import subprocess
 import pytest
 import torch
 from conftest import cli, cli_env
-from lerobot_safety.hj.ddpg import load_hj_networks, save_hj_networks
+from lerobot_safety.hj.checkpoint import load_hj_networks, save_hj_networks
 from test_shield import parts  # noqa: F401  (a fixture: the tiny nominal and world model)
 
 import lerobot_safety.policies  # noqa: F401  (registers our policy types)

@@ -13,7 +13,6 @@ actions back to env units).
 
 from __future__ import annotations
 
-import contextvars
 import logging
 from collections.abc import Mapping
 from typing import Any
@@ -21,14 +20,11 @@ from typing import Any
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_IMAGES
-from lerobot.utils.device_utils import resolve_safetensors_device
 from torch import Tensor
 
 from lerobot_safety.checkpoints import (  # noqa: F401  (CheckpointMismatchError: re-exported)
     CheckpointMismatchError,
-    load_safetensors,
-    load_state_dict_strict,
-    write_weights_manifest,
+    StrictPretrainedLoading,
 )
 from lerobot_safety.data.splits import split_episodes
 from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig, RSSMWorldModel
@@ -36,9 +32,6 @@ from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, 
 from .configuration_safety_rssm import SafetyRSSMConfig, modality_key
 
 logger = logging.getLogger(__name__)
-
-_LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("safety_rssm_loading", default=False)
-
 
 class WorldModelIsNotAPolicyError(RuntimeError):
     """Raised by ``select_action`` / ``predict_action_chunk`` of a bare world model."""
@@ -67,7 +60,7 @@ def rssm_config_from_policy_config(config: SafetyRSSMConfig) -> RSSMConfig:
     )
 
 
-class SafetyRSSMPolicy(PreTrainedPolicy):
+class SafetyRSSMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
     """DreamerV3-style RSSM world model with a failure-margin head ``l(z)`` (unsafe iff ``l(z) < 0``).
 
     ``forward(batch)`` filters the ``[B, seq_len]`` windows of a ``lerobot-train`` batch and returns the
@@ -125,7 +118,7 @@ class SafetyRSSMPolicy(PreTrainedPolicy):
 
     def _set_image_stats(self, dataset_stats: Mapping[str, Mapping[str, Tensor]] | None) -> None:
         if dataset_stats is None:
-            if _LOADING_PRETRAINED.get():
+            if self.loading_pretrained():
                 return  # the checkpoint's normalisation buffers are loaded right after construction
             raise ValueError("image_normalization='dataset_stats' needs dataset_stats when building a new model")
         for m in self.model.config.image_shapes:
@@ -134,29 +127,6 @@ class SafetyRSSMPolicy(PreTrainedPolicy):
             if stats is None or "mean" not in stats or "std" not in stats:
                 raise ValueError(f"dataset_stats has no mean/std for {key}")
             self.model.set_image_normalization(m, stats["mean"], torch.as_tensor(stats["std"]).clamp_min(1e-3))
-
-    # ------------------------------------------------------------------------- loading (strict)
-    @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *args: Any, **kwargs: Any) -> SafetyRSSMPolicy:
-        """Load a checkpoint; every weight must be present with the right shape (see :meth:`_load_as_safetensor`)."""
-        token = _LOADING_PRETRAINED.set(True)
-        try:
-            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
-        finally:
-            _LOADING_PRETRAINED.reset(token)
-
-    @classmethod
-    def _load_as_safetensor(cls, model: SafetyRSSMPolicy, model_file: str, map_location: str, strict: bool):
-        """Strict loading whatever ``strict`` says: LeRobot loads with ``strict=False``, which would leave
-        missing weights at their random initialisation silently."""
-        state = load_safetensors(model_file, device=resolve_safetensors_device(map_location))
-        load_state_dict_strict(model, state, f"safety_rssm checkpoint {model_file}")
-        return model
-
-    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
-        """LeRobot's save, plus the sha256 of the weights (``weights_manifest.json``), checked on load."""
-        super()._save_pretrained(save_directory, state_dict)
-        write_weights_manifest(save_directory)
 
     # ------------------------------------------------------------------------- LeRobot API
     def get_optim_params(self) -> list[dict[str, Any]]:
