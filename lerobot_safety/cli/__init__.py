@@ -11,7 +11,7 @@ import argparse
 import logging
 import sys
 
-from lerobot_safety.cli import configs, data, diagnose, reproduce, shield
+from lerobot_safety.cli import configs, data, diagnose, label, reproduce, shield
 from lerobot_safety.cli import eval as eval_cmd
 from lerobot_safety.cli.common import parse_env_config
 
@@ -25,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lerobot-safety", description=__doc__.splitlines()[0],
                                      epilog="--debug (anywhere on the command line): show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
-    for module in (data, shield, reproduce, configs, diagnose, eval_cmd):
+    for module in (data, label, shield, reproduce, configs, diagnose, eval_cmd):
         module.add_parsers(sub)
     return parser
 

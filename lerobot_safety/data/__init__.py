@@ -1,9 +1,10 @@
-"""Safety datasets: schema, frame-by-frame writer, recording from simulation, trajectory splits.
+"""Safety datasets: schema, frame-by-frame writer, recording from simulation, labelling by rule, trajectory splits.
 
 Importing it installs :mod:`lerobot_safety.data.window_queries` (faster LeRobot window loading).
 """
 
 from lerobot_safety.data import window_queries
+from lerobot_safety.data.labelling import ImageRule, label_dataset
 from lerobot_safety.data.schema import (
     ENV_STATE_KEY,
     FAILURE_KEY,
@@ -21,9 +22,11 @@ __all__ = [
     "ENV_STATE_KEY",
     "FAILURE_KEY",
     "MODALITIES",
+    "ImageRule",
     "SafetyDatasetWriter",
     "check_safety_dataset_features",
     "image_key",
+    "label_dataset",
     "load_splits",
     "safety_features",
     "save_splits",

@@ -10,6 +10,7 @@ at import. Generic code reads only the spec:
 * closed-loop summaries (:mod:`lerobot_safety.evaluation`): the privileged ``safety.quantity`` in every
   status record (``rollout_history()``), ``episode_rates`` (extra per-episode booleans such as "escaped")
   and an optional ``plot_episodes``;
+* labelling recorded datasets (:mod:`lerobot_safety.data.labelling`, ``label --env``): ``safety.image_rule``;
 * the CLI's choices (``record --env``, ``--policy``) and the Hub card (``card``).
 
 The env itself is a gymnasium env with LeRobot's observation conventions: ``pixels = {modality: HxWx3
@@ -29,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_safety.data.labelling import ImageRule
+
 __all__ = ["Demonstrator", "EnvSpec", "EpisodeRate", "SafetySpec"]
 
 Demonstrator = Callable[[Mapping[str, Any], Mapping[str, Any]], np.ndarray]
@@ -37,12 +40,24 @@ Demonstrator = Callable[[Mapping[str, Any], Mapping[str, Any]], np.ndarray]
 
 @dataclass(frozen=True)
 class SafetySpec:
-    """The privileged safety quantity, its threshold and the label rule (unsafe iff ``quantity > threshold``)."""
+    """The privileged safety quantity, its threshold and the label rule (unsafe iff ``quantity > threshold``).
+
+    ``image_rule``: where the label is a rule over one recorded image stream (the env's own rule, exactly), the
+    typed rule, so that ``lerobot-safety label --env <name>`` can label datasets recorded without labels
+    (e.g. by the stock ``lerobot-record``); its threshold and quantity are the spec's.
+    """
 
     quantity: str
     threshold: float
     label_rule: str
     quantity_label: str = ""
+    image_rule: ImageRule | None = None
+
+    def __post_init__(self) -> None:
+        rule = self.image_rule
+        if rule is not None and (rule.threshold != self.threshold or rule.quantity != self.quantity):
+            raise ValueError(f"the image rule ({rule.quantity} > {rule.threshold}) must label the spec's own "
+                             f"quantity and threshold ({self.quantity} > {self.threshold})")
 
     def is_unsafe(self, value: Any) -> np.ndarray:
         return np.asarray(value, dtype=np.float64) > self.threshold

@@ -16,6 +16,7 @@ from lerobot_safety.envs.wax_melting.env import (
     STATE_NAMES,
     WaxMeltingGymEnv,
     WaxSceneParams,
+    wax_image_rule,
     wax_roi,
 )
 from lerobot_safety.envs.wax_melting.thermal import (
@@ -56,6 +57,7 @@ ENV_SPEC = register_env(EnvSpec(
                     f"{DEFAULT_THERMAL.ir_threshold} on the {DEFAULT_THERMAL.ir_low:g}-{DEFAULT_THERMAL.ir_high:g} C "
                     f"scale (about {DEFAULT_THERMAL.threshold_temperature:g} C)"),
         quantity_label="mean wax IR intensity (privileged)",
+        image_rule=wax_image_rule(),
     ),
     make_env=_make_data_env,
     demonstrators={mode: make_demonstrator(mode) for mode in DEMONSTRATOR_MODES},
@@ -64,7 +66,6 @@ ENV_SPEC = register_env(EnvSpec(
     card=Path(__file__).with_name("card.md"),
     default_image_size=64,
     default_max_steps=200,
-    extra={"label_rule": label_rule, "roi": wax_roi},
 ))
 
 __all__ = [
@@ -86,6 +87,7 @@ __all__ = [
     "label_rule",
     "thermal_step",
     "transfer_coefficient",
+    "wax_image_rule",
     "wax_ir_mean",
     "wax_roi",
 ]

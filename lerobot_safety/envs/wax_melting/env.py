@@ -44,6 +44,8 @@ import numpy as np
 from gymnasium import spaces
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
+from lerobot_safety.data.labelling import ImageRule
+from lerobot_safety.data.schema import image_key
 from lerobot_safety.envs.fr3 import HOME_QPOS, CameraMount, EndEffectorController, FR3Scene, SceneConfig
 from lerobot_safety.envs.fr3.controller import ACTION_NAMES
 from lerobot_safety.envs.fr3.scene import TCP_OFFSET
@@ -110,6 +112,15 @@ _SEED_QPOS = (0.0, 0.3, 0.0, -2.2, 0.0, 2.5, HOME_QPOS[6] + np.pi / 2)
 def wax_roi(image_size: int, scene: WaxSceneParams = DEFAULT_SCENE) -> np.ndarray:
     """The wax region of the wrist IR image (``[H, W]`` bool): the label rule's ``roi``."""
     return roi_mask(image_size, scene.roi_fraction)
+
+
+def wax_image_rule(scene: WaxSceneParams = DEFAULT_SCENE, thermal: WaxThermalParams = DEFAULT_THERMAL) -> ImageRule:
+    """The label rule as a typed :class:`ImageRule` on the recorded IR stream: the same pixels as
+    :func:`wax_roi` (the central square of ``roi_fraction``, pixel centres inside, at any image size), grey
+    mean, ``> ir_threshold``; i.e. :func:`~lerobot_safety.envs.wax_melting.thermal.label_rule`, frame by frame."""
+    half = scene.roi_fraction / 2
+    return ImageRule(key=image_key("ir"), roi=(0.5 - half, 0.5 - half, 0.5 + half, 0.5 + half),
+                     threshold=thermal.ir_threshold, channel=None, statistic="mean", quantity="ir_mean")
 
 
 def _build_task(p: WaxSceneParams):
