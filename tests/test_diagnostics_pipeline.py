@@ -177,20 +177,24 @@ def _is_png(path: Path) -> bool:
 def test_raw_signal_estimation_gap_ir_far_above_rgb():
     """The IR camera reveals the heat (vehicle brightness 70 + 185 h), RGB only through the latched
     "burnt" look: the raw IR signal's normalised MI must be far above RGB's (measured on 300 simulated
-    32x32 trajectories, seeds 0..9 of the trajectory split: IR median ~0.79, RGB ~0.45, concat ~0.84)."""
+    32x32 trajectories with the old 80/10/10 split, seeds 0..9: IR median ~0.79, RGB ~0.45, concat ~0.84;
+    the pooled cross-fitting needs one fold seed, two are used to check the per-seed bookkeeping)."""
     frames = simulate_frames(300, 32, seed=0)
     emb = raw_signal_embeddings(frames)  # default: per-channel intensity statistics
     assert set(emb) == {"rgb", "ir", "rgb+ir"}
     assert emb["rgb+ir"].shape[1] == emb["rgb"].shape[1] + emb["ir"].shape[1]
-    rows = {r["modality"]: r for r in observability_table(emb, frames.unsafe, frames.episode_index, range(10))}
+    rows = {r["modality"]: r for r in observability_table(emb, frames.unsafe, frames.episode_index, range(2),
+                                                          refits=4)}
     ir, rgb, both = (rows[k]["mi_normalized_median"] for k in ("ir", "rgb", "rgb+ir"))
     assert ir > 0.6, rows["ir"]
     assert rgb < ir - 0.25, (rgb, ir)
     assert both > rgb + 0.2, (both, rgb)
     assert rows["ir"]["balanced_accuracy_median"] > 0.8
+    assert rows["ir"]["ci_low"] > rows["rgb"]["ci_high"]  # the gap is resolved by the intervals
     for r in rows.values():
-        assert len(r["seeds"]) + len(r["skipped_seeds"]) == 10
-        assert all(s["n_train"] + s["n_calib"] + s["n_eval"] == r["n"] for s in r["seeds"])
+        assert len(r["seeds"]) + len(r["skipped_seeds"]) == 2
+        assert all(s["n_eval"] == r["n"] and s["n_groups"] == 300 for s in r["seeds"])
+        assert 0.0 <= r["ci_low"] <= r["seeds"][0]["mi_normalized"] <= r["ci_high"] <= 1.0
 
 
 def test_raw_pixels_alone_hide_much_of_the_hot_vehicle_from_a_linear_probe():
@@ -201,8 +205,8 @@ def test_raw_pixels_alone_hide_much_of_the_hot_vehicle_from_a_linear_probe():
     pix = raw_signal_embeddings(frames, ["ir"], size=4, features="pixels")
     stats = raw_signal_embeddings(frames, ["ir"], features="stats")
     assert pix["ir"].shape == (len(frames), 16)  # IR keeps one channel
-    pix_mi = observability_table(pix, frames.unsafe, frames.episode_index, range(6))[0]["mi_normalized_median"]
-    stats_mi = observability_table(stats, frames.unsafe, frames.episode_index, range(6))[0]["mi_normalized_median"]
+    pix_mi = observability_table(pix, frames.unsafe, frames.episode_index, (0,), refits=0)[0]["mi_normalized_median"]
+    stats_mi = observability_table(stats, frames.unsafe, frames.episode_index, (0,), refits=0)[0]["mi_normalized_median"]
     print(f"pooled pixels {pix_mi:.3f}, statistics {stats_mi:.3f}")
     assert stats_mi > 0.7 and pix_mi < stats_mi - 0.2, (pix_mi, stats_mi)
     with pytest.raises(ValueError, match="features must be one of"):
@@ -231,9 +235,11 @@ def test_diagnose_observability_raw_cli_outputs_consistent(small_dataset, tmp_pa
         for s in r["seeds"]:
             assert math.isclose(s["mi_normalized"] * s["label_entropy_bits"], s["mi_bits"], rel_tol=1e-9, abs_tol=1e-12)
             assert 0.0 <= s["accuracy"] <= 1.0 and 0.0 <= s["balanced_accuracy"] <= 1.0
-            assert s["n_train"] + s["n_calib"] + s["n_eval"] == r["n"]
+            assert s["n_eval"] == r["n"] and s["n_train"] < r["n"]
+            assert s["mi_normalized"] == max(0.0, s["mi_normalized_raw"]) and s["clipped"] == (s["mi_normalized_raw"] < 0)
         line = next(ln for ln in md.splitlines() if ln.startswith(f"| {r['modality']} |"))
         assert f"| {r['mi_normalized_median']:.3f} |" in line
+        assert f"| [{r['ci_low']:.3f}, {r['ci_high']:.3f}]" in line and r["ci_seed"] == 0
         assert f"| {r['n']} | 40 | {len(r['seeds'])} |" in line
 
 

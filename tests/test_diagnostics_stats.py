@@ -21,6 +21,8 @@ from lerobot_safety.diagnostics import (
     safety_confusion,
     wilson_interval,
 )
+from lerobot_safety.diagnostics.stats import L2_GRID
+from lerobot_safety.diagnostics.synthetic import gaussian_normalized_mi, grouped_gaussian_data
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -218,11 +220,16 @@ def test_probe_uninformative_features(seed):
     n_groups, per_group = 200, 20
     x = rng.normal(size=(n_groups * per_group, 16))
     y = rng.random(n_groups * per_group) < 0.4
-    res = observability_probe(x, y, _grouped(n_groups, per_group), seed=seed)
-    assert abs(res.mi_normalized) < 0.05
-    assert res.mi_normalized < 0.02  # never a large positive value
-    assert res.mi_bits == pytest.approx(res.label_entropy_bits - res.cross_entropy_bits)
+    res = observability_probe(x, y, _grouped(n_groups, per_group), seed=seed, refits=4)
+    assert 0.0 <= res.mi_normalized < 0.02  # never a large positive value, never negative
+    raw = res.label_entropy_bits - res.cross_entropy_bits
+    assert abs(raw / res.label_entropy_bits) < 0.05
+    # clipped at the label-prior baseline 0 (a negative raw bound is reported, and flagged)
+    assert res.mi_normalized_raw == pytest.approx(raw / res.label_entropy_bits)
+    assert res.mi_bits == pytest.approx(max(0.0, raw))
+    assert res.clipped == (raw < 0.0)
     assert res.mi_normalized == pytest.approx(res.mi_bits / res.label_entropy_bits)
+    assert res.ci_low == 0.0 <= res.mi_normalized <= res.ci_high < 0.05  # the interval reaches 0
     assert abs(res.balanced_accuracy - 0.5) < 0.06
 
 
@@ -234,8 +241,8 @@ def test_probe_deterministic_label_is_fully_observable():
     x = rng.normal(size=(n, 6))
     x[:, 0] = np.where(y, 1.0, -1.0) * (2.0 + rng.exponential(size=n))  # margin of 4 around 0
     assert np.array_equal(x[:, 0] > 0, y)
-    res = observability_probe(x, y.astype(np.int64), _grouped(n_groups, per_group))
-    assert res.mi_normalized > 0.9
+    res = observability_probe(x, y.astype(np.int64), _grouped(n_groups, per_group), refits=4)
+    assert res.mi_normalized > 0.9 and res.ci_high > 0.9 and not res.clipped
     assert res.accuracy == 1.0 and res.balanced_accuracy == 1.0
     assert res.cross_entropy_bits < 0.1 * res.label_entropy_bits
 
@@ -243,22 +250,56 @@ def test_probe_deterministic_label_is_fully_observable():
 @pytest.mark.parametrize("prior, separation", [(0.3, 1.5), (0.5, 1.0), (0.2, 2.5)])
 def test_probe_matches_true_mutual_information_of_gaussians(prior, separation):
     rng = np.random.default_rng(11)
-    n_groups, per_group, dim = 1000, 40, 4
+    n_groups, per_group, dim = 600, 40, 4
     n = n_groups * per_group
     y = rng.random(n) < prior
     mu1 = np.zeros(dim)
     mu1[:2] = separation / math.sqrt(2.0)  # |mu_1 - mu_0| = separation, spread over two features
     x = rng.normal(size=(n, dim)) + y[:, None] * mu1
     truth = _true_normalized_mi(prior, separation)
-    # One evaluation split holds 4,000 samples, whose sampling noise alone is about 0.014 in
-    # normalised units (an oracle probe with the true posterior scatters as much), so we check each
-    # split loosely and the average over 8 group splits (seeds) tightly.
-    results = [observability_probe(x, y, _grouped(n_groups, per_group), seed=s) for s in range(8)]
+    # Cross-fitting pools all 24,000 samples (independent here), so the estimate must be close to the
+    # truth and its interval must cover it.
+    results = [observability_probe(x, y, _grouped(n_groups, per_group), seed=0, refits=4)]
     estimates = np.array([r.mi_normalized for r in results])
-    assert np.all(np.abs(estimates - truth) < 0.06), (estimates, truth)
-    assert estimates.mean() == pytest.approx(truth, abs=0.03)
+    assert np.all(np.abs(estimates - truth) < 0.03), (estimates, truth)
+    assert all(r.ci_low <= truth <= r.ci_high and r.ci_high - r.ci_low < 0.08 for r in results), results
     # the probe is well specified (the Bayes posterior is logistic), so little rescaling is needed
     assert all(0.5 < r.temperature < 2.0 for r in results)
+
+
+def test_synthetic_truth_matches_quadrature_and_the_bayes_probe():
+    # the generator's truth against this file's own quadrature ...
+    for prior, separation in [(0.3, 1.5), (0.5, 1.0), (0.2, 2.5)]:
+        assert gaussian_normalized_mi(prior, separation) == pytest.approx(
+            _true_normalized_mi(prior, separation), abs=1e-9)
+    # ... and against the cross-entropy of the Bayes posterior on a large correlated sample: the
+    # grouping (Markov labels, AR(1) noise, decaying spectrum) leaves each sample's joint law intact
+    data = grouped_gaussian_data(0.6, n_groups=600, frames=100, dim=8, seed=3)
+    y = data.labels.astype(np.float64)
+    ce = np.mean(np.logaddexp(0.0, data.bayes_logits) - y * data.bayes_logits) / math.log(2.0)
+    h = -(y.mean() * math.log2(y.mean()) + (1 - y.mean()) * math.log2(1 - y.mean()))
+    assert data.true_normalized_mi == pytest.approx(0.6, abs=1e-9)
+    assert 1.0 - ce / h == pytest.approx(0.6, abs=0.02)
+    assert abs(y.mean() - 0.3) < 0.03
+    # within a group, neighbouring labels and embeddings are strongly correlated
+    lab = data.labels.reshape(600, 100)
+    assert np.mean(lab[:, 1:] == lab[:, :-1]) > 0.95
+
+
+@pytest.mark.parametrize("level", [0.1, 0.3, 0.6, 0.9])
+def test_probe_interval_covers_known_mi_at_study_sizes(level):
+    """A small version of ``benchmarks/bench_probe.py`` (50 repetitions, several dimensions): 110
+    trajectories of 50 correlated frames (the studies' held-out sizes), 32-dimensional embeddings.
+    Three data sets per level: at least two intervals cover the truth, median |error| <= 0.05."""
+    errors, covered = [], []
+    for rep in range(3):
+        data = grouped_gaussian_data(level, frames=50, dim=32, seed=1000 * rep)
+        res = observability_probe(data.embeddings, data.labels, data.groups, seed=rep)
+        errors.append(res.mi_normalized - data.true_normalized_mi)
+        covered.append(res.ci_low <= data.true_normalized_mi <= res.ci_high)
+    assert max(abs(e) for e in errors) < 0.1, errors
+    assert np.median(np.abs(errors)) <= 0.05
+    assert sum(covered) >= 2, (errors, covered)
 
 
 def test_probe_result_fields_split_sizes_and_determinism():
@@ -268,28 +309,35 @@ def test_probe_result_fields_split_sizes_and_determinism():
     y = rng.random(n) < 0.5
     x = rng.normal(size=(n, 3)) + y[:, None]
     groups = _grouped(n_groups, per_group)
-    res = observability_probe(x, y, groups, seed=4)
+    res = observability_probe(x, y, groups, seed=4, refits=3)
     assert isinstance(res, ProbeResult)
-    # 50 trajectories -> 40 / 5 / 5 trajectories of 12 samples each
-    assert (res.n_train, res.n_calib, res.n_eval) == (480, 60, 60)
+    # 50 trajectories -> 5 folds of 10; each probe trains on 40 trajectories of 12 samples, and its
+    # temperature and penalty are chosen on the same 480 samples scored out of fold; all 600 are scored
+    assert (res.n_train, res.n_calib, res.n_eval) == (480, 480, 600)
+    assert (res.n_groups, res.folds, res.n_boot, res.confidence) == (50, 5, 2000, 0.95)
     assert set(res.to_dict()) == {
         "mi_normalized", "mi_bits", "label_entropy_bits", "accuracy", "balanced_accuracy",
-        "cross_entropy_bits", "temperature", "n_train", "n_calib", "n_eval",
+        "cross_entropy_bits", "temperature", "n_train", "n_calib", "n_eval", "ci_low", "ci_high",
+        "mi_normalized_raw", "clipped", "n_groups", "folds", "l2", "confidence", "n_boot",
     }
+    assert len(res.l2) == 5 and all(v in L2_GRID for v in res.l2)
     assert 0.0 < res.label_entropy_bits <= 1.0 and res.temperature > 0
+    assert 0.0 <= res.ci_low <= res.mi_normalized <= res.ci_high <= 1.0
     with pytest.raises(FrozenInstanceError):
         res.mi_bits = 0.0  # type: ignore[misc]
     # same seed -> identical result, also from torch inputs and shuffled samples
-    assert observability_probe(x, y, groups, seed=4) == res
+    assert observability_probe(x, y, groups, seed=4, refits=3) == res
     as_torch = [torch.from_numpy(a) for a in (x, y, groups)]
-    assert observability_probe(*as_torch, seed=4) == res
+    assert observability_probe(*as_torch, seed=4, refits=3) == res
     perm = rng.permutation(n)
-    shuffled = observability_probe(x[perm], y[perm], groups[perm], seed=4)
-    assert shuffled.to_dict() == pytest.approx(res.to_dict(), rel=1e-6, abs=1e-9)
-    # another seed -> another split of the trajectories
-    assert observability_probe(x, y, groups, seed=5) != res
+    shuffled = observability_probe(x[perm], y[perm], groups[perm], seed=4, refits=3).to_dict()
+    ref = res.to_dict()
+    assert shuffled.pop("l2") == ref.pop("l2") and shuffled.pop("clipped") == ref.pop("clipped")
+    assert shuffled == pytest.approx(ref, rel=1e-5, abs=1e-6)
+    # another seed -> another assignment of the trajectories to folds
+    assert observability_probe(x, y, groups, seed=5, refits=3) != res
     # string group ids work as well
-    assert observability_probe(x, y, np.array([f"traj{g:03d}" for g in groups]), seed=4) == res
+    assert observability_probe(x, y, np.array([f"traj{g:03d}" for g in groups]), seed=4, refits=3) == res
 
 
 def test_probe_error_single_class():
@@ -298,14 +346,23 @@ def test_probe_error_single_class():
         observability_probe(x, np.zeros(200), _grouped(20, 10))
 
 
-def test_probe_error_single_class_in_evaluation_split():
-    # every trajectory has a constant label; with 10 trajectories the evaluation split holds exactly
-    # one trajectory, hence a single class, whatever the seed
+def test_probe_constant_label_trajectories_pool_over_folds():
+    # Every trajectory has a constant label. The old single 10 % evaluation split held one trajectory
+    # (one class: H(Y) undefined); the pooled cross-fitting scores all ten and finds no information.
     x = np.random.default_rng(0).normal(size=(100, 3))
     y = np.repeat(np.arange(10) % 2, 10)
-    for seed in range(3):
-        with pytest.raises(ValueError, match="evaluation split .* contains only"):
-            observability_probe(x, y, _grouped(10, 10), seed=seed)
+    res = observability_probe(x, y, _grouped(10, 10), seed=0, refits=3)
+    assert res.n_eval == 100 and res.label_entropy_bits == pytest.approx(1.0)
+    assert res.mi_normalized < 0.1 and res.ci_low == 0.0
+
+
+def test_probe_error_single_class_in_training_folds():
+    # only trajectory 0 holds unsafe samples: the folds without it have no unsafe sample to train on
+    x = np.random.default_rng(0).normal(size=(200, 3))
+    y = np.zeros(200)
+    y[:5] = 1
+    with pytest.raises(ValueError, match="training folds of .* contain only safe samples"):
+        observability_probe(x, y, _grouped(20, 10))
 
 
 def test_probe_error_too_few_groups():

@@ -92,7 +92,8 @@ def add_diagnose_parser(subparsers: argparse._SubParsersAction) -> argparse.Argu
     obs = sub.add_parser(
         "observability",
         help="mutual-information probe of each modality's encoder branch (or raw signal) for the safety label",
-        description="One row per modality (and their concatenation): normalised MI I/H(Y), MI bits, accuracy, "
+        description="One row per modality (and their concatenation): normalised MI I/H(Y) with its 95% "
+                    "cluster-bootstrap interval, MI bits, accuracy, "
                     "balanced accuracy. With --world-model: embeddings of the model's encoder branches on "
                     "trajectories it never saw. Without: raw-signal embeddings (downsampled pixels and "
                     "intensity statistics), the method's observation-signal table.",
@@ -105,8 +106,11 @@ def add_diagnose_parser(subparsers: argparse._SubParsersAction) -> argparse.Argu
     obs.add_argument("--raw-features", default="stats", choices=["pixels", "stats", "pixels+stats"],
                      help="raw signal: per-channel intensity statistics (default), --raw-size pooled pixels, or both")
     obs.add_argument("--seeds", type=int, nargs="+", default=list(range(10)),
-                     help="seeds of the 80/10/10 trajectory split; median and mean ± std are reported (default 0..9)")
-    obs.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the linear probe (default 1e-2)")
+                     help="seeds of the 5-fold trajectory cross-fitting; median, mean ± std and the mean 95%% "
+                          "bootstrap interval are reported (default 0..9)")
+    obs.add_argument("--l2", type=float, nargs="+", default=None,
+                     help="candidate L2 penalties of the linear probe, chosen by nested cross-validation "
+                          "(default: lerobot_safety.diagnostics.stats.L2_GRID)")
     obs.set_defaults(func=_cmd_observability)
 
     roll = sub.add_parser(

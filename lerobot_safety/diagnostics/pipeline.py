@@ -482,28 +482,31 @@ _PROBE_FIELDS = ("mi_normalized", "mi_bits", "label_entropy_bits", "accuracy", "
 
 def observability_table(
     embeddings: Mapping[str, np.ndarray], labels: np.ndarray, groups: np.ndarray, seeds: Sequence[int] = (0,),
-    l2: float = 1e-2,
+    l2: float | Sequence[float] | None = None, refits: int | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per embedding: probe metrics averaged over ``seeds`` (the 80/10/10 trajectory split),
-    their standard deviations (``*_std``) and medians (``*_median``), the per-seed results and ``n``
-    (samples). With few trajectories the evaluation split holds few unsafe frames and single seeds can
-    give large negative outliers (a confidently wrong probe on a near-separable calibration split); the
-    median over seeds is the robust summary. ``l2`` is the
-    probe's weight penalty (:func:`observability_probe`; 1e-2 keeps the logits of nearly separable
-    embeddings finite, which the temperature scaling can then sharpen).
+    """One row per embedding: probe metrics averaged over ``seeds`` (each seed: one K-fold cross-fitting by
+    trajectory, :func:`observability_probe`), their standard deviations (``*_std``) and medians
+    (``*_median``), the per-seed results and ``n`` (samples). Seeds only move the fold assignment (every
+    seed pools all trajectories), so one interval suffices: ``ci_low`` / ``ci_high`` are the 95 % interval
+    of I/H(Y) of the first usable seed (``ci_seed``), the only seed that pays for the interval's refits;
+    ``clipped``: the mean over seeds of the unclipped bound is below the label-prior baseline 0. ``l2``:
+    candidate penalties (``None``: the probe's default grid, chosen by nested cross-validation); ``refits``:
+    the first seed's refits (``None``: the probe's default).
 
-    A seed whose split is degenerate (an evaluation split with one class only) is skipped and listed in
+    A seed whose training folds are degenerate (one class only) is skipped and listed in
     ``skipped_seeds``; if every seed fails, its error is raised.
     """
     rows = []
+    kw = ({} if l2 is None else {"l2": l2}) | ({} if refits is None else {"refits": refits})
     for name, emb in embeddings.items():
         per_seed, skipped, last_err = [], [], None
         for seed in seeds:
             try:
-                res = observability_probe(emb, labels, groups, seed=int(seed), l2=l2)
+                extra = {"refits": 0} if per_seed else {}  # one interval per row: the first seed's
+                res = observability_probe(emb, labels, groups, seed=int(seed), **(kw | extra))
                 per_seed.append({"seed": int(seed), **res.to_dict()})
             except ValueError as err:
-                if "contains only" not in str(err):
+                if "contain only" not in str(err):
                     raise
                 skipped.append(int(seed))
                 last_err = err
@@ -517,6 +520,9 @@ def observability_table(
             row[key] = float(vals.mean())
             row[f"{key}_std"] = float(vals.std(ddof=1)) if len(vals) > 1 else 0.0
             row[f"{key}_median"] = float(np.median(vals))
+        first = per_seed[0]
+        row["ci_low"], row["ci_high"], row["ci_seed"] = first["ci_low"], first["ci_high"], first["seed"]
+        row["clipped"] = bool(np.mean([r["mi_normalized_raw"] for r in per_seed]) < 0.0)
         row["n_eval_mean"] = float(np.mean([r["n_eval"] for r in per_seed]))
         row["seeds"] = per_seed
         row["skipped_seeds"] = skipped
@@ -533,19 +539,21 @@ def _fmt(x: Any, digits: int = 3) -> str:
 
 
 def observability_markdown(rows: Sequence[Mapping[str, Any]], title: str = "Observability") -> str:
-    """Markdown table: modality, I/H(Y) (median over seeds, then mean ± std), I bits, accuracy, balanced
-    accuracy (mean ± std over seeds), n, trajectories."""
+    """Markdown table: modality, I/H(Y) (median over seeds), its 95 % interval (``*``: clipped at the
+    label-prior baseline 0), I/H(Y) mean ± std over seeds, I bits, accuracy, balanced accuracy, n,
+    trajectories, seeds."""
     def pm(row: Mapping[str, Any], key: str) -> str:
         std = row.get(f"{key}_std", 0.0)
         return f"{row[key]:.3f} ± {std:.3f}" if len(row.get("seeds", ())) > 1 else f"{row[key]:.3f}"
 
     lines = [f"### {title}", "",
-             "| modality | I/H(Y) median | I/H(Y) mean ± std | I (bits) | accuracy | balanced accuracy | n | "
-             "trajectories | seeds |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             ("| modality | I/H(Y) median | I/H(Y) 95% CI | I/H(Y) mean ± std | I (bits) | accuracy | balanced accuracy "
+              "| n | trajectories | seeds |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         med = r.get("mi_normalized_median", r["mi_normalized"])
-        lines.append(f"| {r['modality']} | {med:.3f} | {pm(r, 'mi_normalized')} | {pm(r, 'mi_bits')} | "
+        ci = f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}]{'*' if r.get('clipped') else ''}" if "ci_low" in r else "-"
+        lines.append(f"| {r['modality']} | {med:.3f} | {ci} | {pm(r, 'mi_normalized')} | {pm(r, 'mi_bits')} | "
                      f"{pm(r, 'accuracy')} | {pm(r, 'balanced_accuracy')} | {r['n']} | {r['n_trajectories']} | "
                      f"{len(r.get('seeds', ()))} |")
     return "\n".join(lines) + "\n"
@@ -558,8 +566,8 @@ def _new_figure(width: float, height: float) -> Figure:
 
 
 def _plot_observability(tables: Mapping[str, Sequence[Mapping[str, Any]]], path: Path, title: str) -> Path:
-    """Bars of the median over seeds of I/H(Y) and of the balanced accuracy per modality, with the
-    interquartile range over seeds as error bars (robust to single-seed outliers)."""
+    """Bars of the median over seeds of I/H(Y) and of the balanced accuracy per modality; error bars: the
+    95 % bootstrap interval of I/H(Y), the interquartile range over seeds of the balanced accuracy."""
     labels, stats = [], {"mi_normalized": [], "balanced_accuracy": []}
     for source, rows in tables.items():
         for r in rows:
@@ -567,6 +575,8 @@ def _plot_observability(tables: Mapping[str, Sequence[Mapping[str, Any]]], path:
             for key, acc in stats.items():
                 vals = np.array([s[key] for s in r.get("seeds", ())] or [r[key]], dtype=np.float64)
                 q25, med, q75 = np.percentile(vals, [25, 50, 75])
+                if key == "mi_normalized" and "ci_low" in r:  # the bootstrap interval
+                    q25, q75 = min(r["ci_low"], med), max(r["ci_high"], med)
                 acc.append((med, med - q25, q75 - med))
     fig = _new_figure(max(6.0, 1.4 * len(labels) + 3.0), 4.2)
     axes = fig.subplots(1, 2)
@@ -574,7 +584,8 @@ def _plot_observability(tables: Mapping[str, Sequence[Mapping[str, Any]]], path:
     for ax, (key, vals), ylabel, ref in zip(axes, stats.items(), ("I(Y;X) / H(Y)", "balanced accuracy"), (0.0, 0.5)):
         med = np.array([v[0] for v in vals])
         err = np.array([[v[1] for v in vals], [v[2] for v in vals]])
-        ax.bar(xs, med, yerr=err, capsize=5, color="tab:blue", alpha=0.85, label="median, IQR over seeds")
+        ax.bar(xs, med, yerr=err, capsize=5, color="tab:blue", alpha=0.85,
+               label="median, 95% CI" if key == "mi_normalized" else "median, IQR over seeds")
         ax.set_xticks(xs, labels)
         ax.set_ylabel(ylabel)
         ax.set_ylim(min(0.0, float(np.min(med - err[0])) - 0.05), 1.05)
@@ -628,7 +639,7 @@ def diagnose_observability(
     raw_size: int = 8,
     raw_features: str = "stats",
     seeds: Sequence[int] = tuple(range(10)),
-    l2: float = 1e-2,
+    l2: float | Sequence[float] | None = None,
     device: str = "cpu",
     batch_size: int = 256,
     progress: bool = True,
@@ -701,8 +712,10 @@ def diagnose_observability(
     (out / "observability.md").write_text(
         observability_markdown(rows, title)
         + f"\nEpisodes: {source}. I/H(Y): Barber-Agakov lower bound of the normalised mutual information of a "
-          f"temperature-scaled linear probe, 80/10/10 trajectory split, over seeds {list(seeds)} (seeds with a "
-          f"single-class split are skipped, see the JSON).\n"
+          f"temperature-scaled linear probe, 5-fold cross-fitting by trajectory (penalty and temperature chosen "
+          f"inside the training folds), pooled over all trajectories, clipped at the label-prior baseline 0 "
+          f"(* in the CI column: clipped); 95% CI: cluster bootstrap over trajectories; over seeds {list(seeds)} of "
+          f"the fold assignment (seeds with single-class training folds are skipped, see the JSON).\n"
     )
     _plot_observability({source_name: rows}, out / "observability.png", title)
     return result

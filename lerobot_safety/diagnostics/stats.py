@@ -15,14 +15,17 @@ Label convention everywhere: ``1`` (or ``True``) means *unsafe*, ``0`` (``False`
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from statistics import NormalDist
 from typing import Any
 
 import numpy as np
+import scipy.optimize
 import torch
 
 __all__ = [
+    "L2_GRID",
     "ProbeResult",
     "SafetyConfusion",
     "observability_probe",
@@ -70,21 +73,40 @@ def _binary_entropy_bits(p: float) -> float:
 # --------------------------------------------------------------------------------------------------
 # observability probe
 # --------------------------------------------------------------------------------------------------
+L2_GRID = (10.0, 1.0, 1e-1, 1e-2, 1e-3)
+"""Default candidate weight penalties of the probe (mean BCE in nats on standardised features), searched
+from the strongest down (warm starts); the chosen one is the first of the smallest inner-CV losses."""
+
+
 @dataclass(frozen=True)
 class ProbeResult:
-    """Result of :func:`observability_probe`; every metric is measured on the evaluation split.
+    """Result of :func:`observability_probe` (K-fold cross-fitting by group, pooled over all samples).
 
     Attributes:
-        mi_normalized: ``mi_bits / label_entropy_bits``, the fraction of the label entropy explained.
-        mi_bits: Barber-Agakov lower bound ``H(Y) - CE`` on ``I(Y; X)`` in bits. Reported raw: it can
-            be slightly negative when the features carry no information (the probe then pays a small
-            price for its fitted parameters).
-        label_entropy_bits: ``H(Y)`` in bits of the label frequencies on the evaluation split.
-        accuracy: fraction of evaluation samples classified correctly (threshold 0.5).
-        balanced_accuracy: mean of the recall on unsafe samples and the recall on safe samples.
-        cross_entropy_bits: mean negative log2-likelihood of the temperature-scaled probe.
-        temperature: the fitted temperature ``T > 0`` (probabilities are ``sigmoid(logit / T)``).
-        n_train, n_calib, n_eval: number of samples in each split.
+        mi_normalized: ``max(0, mi_normalized_raw)``, the fraction of the label entropy explained.
+        mi_bits: ``max(0, H(Y) - CE)``, the Barber-Agakov lower bound on ``I(Y; X)`` in bits, clipped
+            at the label-prior baseline (a probe that ignores ``X`` attains 0).
+        label_entropy_bits: ``H(Y)`` in bits of the label frequencies of all (pooled) samples.
+        accuracy: fraction of samples classified correctly by their out-of-fold probe (threshold 0.5).
+        balanced_accuracy: mean of the out-of-fold recalls on unsafe and on safe samples.
+        cross_entropy_bits: pooled mean out-of-fold negative log2-likelihood ``CE`` of the
+            temperature-scaled probes.
+        temperature: median over the folds of the fitted temperature ``T > 0``
+            (probabilities are ``sigmoid(logit / T)``).
+        n_train: mean number of training samples of a fold's probe.
+        n_calib: mean number of samples the temperature and the penalty of a fold were chosen on:
+            the fold's training samples, each scored by an inner probe that did not see it.
+        n_eval: number of samples whose out-of-fold cross-entropy is pooled (all of them).
+        ci_low, ci_high: ``confidence`` bootstrap interval of ``mi_normalized`` (cluster bootstrap
+            over groups, percentile method), clipped at 0 like the point estimate.
+        mi_normalized_raw: ``(H(Y) - CE) / H(Y)`` before clipping (negative: the probe is worse than
+            the label prior, i.e. no detectable information).
+        clipped: whether the point estimate was clipped at 0.
+        n_groups: number of distinct groups (trajectories).
+        folds: number of cross-fitting folds ``K``.
+        l2: the penalties chosen by the inner cross-validation, one per fold.
+        confidence: level of the interval.
+        n_boot: number of bootstrap resamples.
     """
 
     mi_normalized: float
@@ -97,78 +119,93 @@ class ProbeResult:
     n_train: int
     n_calib: int
     n_eval: int
+    ci_low: float = float("nan")
+    ci_high: float = float("nan")
+    mi_normalized_raw: float = float("nan")
+    clipped: bool = False
+    n_groups: int = 0
+    folds: int = 0
+    l2: tuple[float, ...] = ()
+    confidence: float = 0.95
+    n_boot: int = 0
 
-    def to_dict(self) -> dict[str, float | int]:
-        """Return the fields as a plain ``dict`` (e.g. for JSON)."""
-        return asdict(self)
+    def to_dict(self) -> dict[str, Any]:
+        """Return the fields as a plain ``dict`` (e.g. for JSON; ``l2`` becomes a list)."""
+        out = asdict(self)
+        out["l2"] = list(self.l2)
+        return out
 
 
-def _split_groups(
-    groups: np.ndarray, seed: int, fractions: tuple[float, float, float]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split sample indices into train / calibration / evaluation BY GROUP (trajectory).
+def _assign_folds(y: np.ndarray, inverse: np.ndarray, n_groups: int, folds: int,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Fold ``0 .. folds-1`` of every group, stratified by the groups' unsafe fraction.
 
-    The sorted distinct group ids are permuted with ``numpy.random.default_rng(seed)``; the last
-    ``round(f_eval * G)`` groups (at least one) form the evaluation split, the
-    ``round(f_calib * G)`` (at least one) before them the calibration split, the rest the training
-    split. The fractions therefore refer to trajectories, not to samples.
+    The groups are shuffled, stably sorted by their fraction of unsafe samples, cut into consecutive
+    blocks of ``folds`` groups, and the groups of each block get a random permutation of the fold ids.
+    Folds therefore differ by at most one group in size and have similar label mixes, so every training
+    set of the cross-fitting (and of its inner cross-validation) sees both classes whenever the data
+    allows.
     """
-    uniq, inverse = np.unique(groups, return_inverse=True)
-    n_groups = len(uniq)
-    if n_groups < 10:
-        raise ValueError(
-            f"observability_probe needs at least 10 distinct groups (trajectories) for an 80/10/10 "
-            f"split by trajectory; got {n_groups}"
-        )
-    f_train, f_calib, f_eval = fractions
-    if min(fractions) <= 0 or not math.isclose(f_train + f_calib + f_eval, 1.0):
-        raise ValueError(f"split fractions must be positive and sum to 1; got {fractions}")
-    n_eval_g = max(1, int(math.floor(f_eval * n_groups + 0.5)))
-    n_calib_g = max(1, int(math.floor(f_calib * n_groups + 0.5)))
-    n_train_g = n_groups - n_eval_g - n_calib_g
-    if n_train_g < 1:
-        raise ValueError(f"split fractions {fractions} leave no training trajectory out of {n_groups}")
-    perm = np.random.default_rng(seed).permutation(n_groups)
-    split_of_group = np.empty(n_groups, dtype=np.int64)
-    split_of_group[perm[:n_train_g]] = 0
-    split_of_group[perm[n_train_g : n_train_g + n_calib_g]] = 1
-    split_of_group[perm[n_train_g + n_calib_g :]] = 2
-    split = split_of_group[inverse.reshape(-1)]
-    return tuple(np.flatnonzero(split == s) for s in range(3))  # type: ignore[return-value]
+    frac = np.bincount(inverse, weights=y, minlength=n_groups) / np.bincount(inverse, minlength=n_groups)
+    order = rng.permutation(n_groups)
+    order = order[np.argsort(frac[order], kind="stable")]
+    fold_of_group = np.empty(n_groups, dtype=np.int64)
+    for start in range(0, n_groups, folds):
+        block = order[start : start + folds]
+        fold_of_group[block] = rng.permutation(folds)[: len(block)]
+    return fold_of_group
 
 
-def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int) -> tuple[np.ndarray, float]:
-    """Fit ``p(y=1|x) = sigmoid(x @ w + b)`` by full-batch L-BFGS (torch, float64).
+def _sigmoid(z: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * z))  # overflow-free
+
+
+class _Standardized:
+    """Features standardised with the mean and standard deviation of ``train`` rows (constant features
+    are only centred)."""
+
+    def __init__(self, x: np.ndarray, train: np.ndarray):
+        xt = x[train]
+        self.mean = xt.mean(axis=0)
+        self.std = xt.std(axis=0)
+        self.std[self.std == 0.0] = 1.0
+        self.train = (xt - self.mean) / self.std
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.mean) / self.std
+
+
+def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
+                  init: np.ndarray | None = None, weights: np.ndarray | None = None) -> np.ndarray:
+    """Fit ``p(y=1|x) = sigmoid(x @ w + b)``; returns ``theta = [w, b]``.
 
     Minimises the mean binary cross-entropy (nats) plus ``0.5 * l2 * ||w||^2`` (the bias is not
-    penalised). The objective is strictly convex for ``l2 > 0``, so the optimum is unique and the
-    deterministic optimiser started from ``w = 0``, ``b = logit(mean(y))`` always finds the same one.
+    penalised) by full-batch L-BFGS (scipy, float64, analytic gradient), from ``init`` (a warm start,
+    e.g. the solution for a stronger penalty) or from ``w = 0``, ``b = logit(mean(y))``. The objective
+    is strictly convex for ``l2 > 0``: the optimum is unique, and the result does not depend on the
+    start beyond the solver tolerance. ``weights`` (e.g. bootstrap multiplicities) turn the mean BCE
+    into a weighted mean.
     """
-    xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
-    yt = torch.from_numpy(y.astype(np.float64))
-    prior = float(yt.mean())
-    w = torch.zeros(xt.shape[1], dtype=torch.float64, requires_grad=True)
-    b = torch.tensor(math.log(prior / (1.0 - prior)), dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS(
-        [w, b],
-        lr=1.0,
-        max_iter=max_iter,
-        max_eval=2 * max_iter,
-        tolerance_grad=1e-10,
-        tolerance_change=1e-14,
-        history_size=50,
-        line_search_fn="strong_wolfe",
-    )
+    n, d = x.shape
+    wts = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64) * (n / float(np.sum(weights)))
+    if init is None:
+        prior = float(y.mean())
+        init = np.zeros(d + 1)
+        init[d] = math.log(prior / (1.0 - prior))
 
-    def closure() -> torch.Tensor:
-        opt.zero_grad()
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(xt @ w + b, yt)
-        loss = loss + 0.5 * l2 * torch.dot(w, w)
-        loss.backward()
-        return loss
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        w = theta[:d]
+        z = x @ w + theta[d]
+        loss = float(np.mean(wts * (np.logaddexp(0.0, z) - y * z))) + 0.5 * l2 * float(w @ w)
+        r = wts * (_sigmoid(z) - y) / n
+        grad = np.empty(d + 1)
+        grad[:d] = x.T @ r + l2 * w
+        grad[d] = r.sum()
+        return loss, grad
 
-    opt.step(closure)
-    return w.detach().numpy(), float(b.detach())
+    res = scipy.optimize.minimize(objective, init, jac=True, method="L-BFGS-B",
+                                  options={"maxiter": max_iter, "gtol": 1e-7, "ftol": 1e-10})
+    return res.x
 
 
 def _nll_nats(logits: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -176,7 +213,8 @@ def _nll_nats(logits: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.logaddexp(0.0, logits) - y * logits
 
 
-def _fit_temperature(logits: np.ndarray, y: np.ndarray, bounds: tuple[float, float]) -> float:
+def _fit_temperature(logits: np.ndarray, y: np.ndarray, bounds: tuple[float, float],
+                     weights: np.ndarray | None = None) -> float:
     """Temperature ``T`` minimising the calibration NLL of ``sigmoid(logits / T)``.
 
     With ``beta = 1/T`` the NLL ``f(beta) = mean(softplus(beta z) - y beta z)`` is convex, its
@@ -189,16 +227,14 @@ def _fit_temperature(logits: np.ndarray, y: np.ndarray, bounds: tuple[float, flo
         raise ValueError(f"temperature_bounds must satisfy 0 < T_min < T_max; got {bounds}")
 
     def slope(log_beta: float) -> float:
-        beta = math.exp(log_beta)
-        prob = 0.5 * (1.0 + np.tanh(0.5 * beta * logits))  # = sigmoid(beta z), overflow-free
-        return float(np.mean((prob - y) * logits))
+        return float(np.average((_sigmoid(math.exp(log_beta) * logits) - y) * logits, weights=weights))
 
     lo, hi = -math.log(t_max), -math.log(t_min)
     if slope(lo) >= 0.0:
         return t_max
     if slope(hi) <= 0.0:
         return t_min
-    for _ in range(100):
+    for _ in range(60):
         mid = 0.5 * (lo + hi)
         if slope(mid) > 0.0:
             hi = mid
@@ -207,58 +243,16 @@ def _fit_temperature(logits: np.ndarray, y: np.ndarray, bounds: tuple[float, flo
     return math.exp(-0.5 * (lo + hi))
 
 
-def observability_probe(
-    embeddings: Any,
-    labels: Any,
-    groups: Any,
-    seed: int = 0,
-    *,
-    l2: float = 1e-3,
-    split: tuple[float, float, float] = (0.8, 0.1, 0.1),
-    max_iter: int = 500,
-    temperature_bounds: tuple[float, float] = (0.25, 1e2),
-) -> ProbeResult:
-    """Estimate how observable the safety label is from an embedding (Barber-Agakov MI bound).
+def _entropy_bits(p: np.ndarray) -> np.ndarray:
+    """Vectorised binary entropy in bits (``0 log 0 = 0``)."""
+    p = np.asarray(p, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = -(p * np.log2(p) + (1.0 - p) * np.log2(1.0 - p))
+    return np.where((p <= 0.0) | (p >= 1.0), 0.0, h)
 
-    Procedure:
 
-    1. Split the samples 80/10/10 BY GROUP (trajectory id) into train / calibration / evaluation,
-       deterministically from ``seed`` (see :func:`_split_groups`), so no trajectory is shared.
-    2. Standardise every feature with the training mean and standard deviation (constant features
-       are only centred).
-    3. Train a logistic-regression probe on the training split: mean BCE + ``0.5 * l2 * ||w||^2``,
-       full-batch L-BFGS in float64 (deterministic, convex).
-    4. Temperature scaling: fit one scalar ``T > 0`` on the calibration split by minimising the NLL
-       of ``sigmoid(logit / T)``.
-    5. On the evaluation split compute the cross-entropy of the scaled probe
-       ``CE = -mean log2 q(y | x)`` and the label entropy ``H(Y)``. Since for any probe ``q``
-       ``I(Y; X) = H(Y) - H(Y|X) >= H(Y) - CE`` (Barber & Agakov 2003), ``mi_bits = H(Y) - CE`` is a
-       lower bound on the mutual information (up to estimation noise).
-
-    ``H(Y)`` is the entropy of the label frequencies *on the evaluation split* so that ``H(Y)`` and
-    ``CE`` are averages over the same samples; with this choice a probe that only outputs the base
-    rate of the evaluation split gets exactly ``mi_bits = 0``.
-
-    Args:
-        embeddings: ``[N, D]`` features (numpy array or torch tensor); must be finite.
-        labels: ``[N]`` safety labels in ``{0, 1}`` (1 = unsafe) or booleans.
-        groups: ``[N]`` trajectory id of every sample (any sortable type).
-        seed: seed of the group split.
-        l2: L2 penalty on the probe weights (the objective's mean BCE is in nats).
-        split: train / calibration / evaluation fractions of the groups.
-        max_iter: maximum number of L-BFGS iterations.
-        temperature_bounds: ``(T_min, T_max)`` searched by the temperature scaling. ``T_min = 0.25``
-            (at most 4x sharper than the probe): a calibration split that the probe happens to
-            separate would otherwise drive ``T`` towards 0 and the evaluation cross-entropy (and the
-            MI bound) to large negative values on the first misclassified evaluation sample.
-
-    Returns:
-        A :class:`ProbeResult`.
-
-    Raises:
-        ValueError: mismatched lengths, non-finite embeddings, labels not in ``{0, 1}``, a single
-            class in the data, fewer than 10 groups, or a split containing a single class.
-    """
+def _check_probe_inputs(embeddings: Any, labels: Any, groups: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated ``(x float64 [N, D], y float64 {0, 1} [N], groups [N])``."""
     x = to_numpy(embeddings)
     if x.ndim != 2:
         raise ValueError(f"embeddings must have shape [N, D]; got shape {tuple(x.shape)}")
@@ -284,46 +278,280 @@ def observability_probe(
             f"labels contain only one class (all {'unsafe' if y[0] else 'safe'}); the mutual "
             "information with a constant label is 0 and a probe cannot be trained"
         )
+    return x, y, g
 
-    parts = _split_groups(g, seed, split)
-    for name, idx in zip(("evaluation", "calibration", "training"), parts[::-1]):
-        if y[idx].min() == y[idx].max():
-            n_groups = len(np.unique(g[idx]))
+
+@dataclass
+class _CrossFit:
+    """Output of :func:`_cross_fit`: per-sample out-of-fold NLL (nats; ``nll`` bias-corrected when asked),
+    out-of-fold scaled logits, and per fold the temperature, the index of the chosen penalty, the training
+    size and the fitted ``(standardisation, theta)`` of every probe (keys ``(i, j, c)`` for the inner
+    probes without folds ``i < j``, ``(k, c)`` for the outer ones)."""
+
+    nll: np.ndarray
+    logits: np.ndarray
+    temperatures: list[float]
+    chosen: list[int]
+    n_train: list[int]
+    solutions: dict
+
+
+def _cross_fit(
+    x: np.ndarray, y: np.ndarray, g: np.ndarray, fold: np.ndarray, folds: int, grid: tuple[float, ...],
+    max_iter: int, temperature_bounds: tuple[float, float], debias: bool, seed: int,
+    weights: np.ndarray | None = None, plan: tuple[int, np.ndarray] | None = None,
+) -> _CrossFit:
+    """Steps 1-3 of :func:`observability_probe` for the fold ids ``fold`` (``0 .. folds-1`` per sample).
+
+    ``weights`` (per sample, e.g. bootstrap multiplicities of the groups) weight every fit, temperature
+    and loss. With ``plan = (c, theta)`` every probe uses the penalty ``grid[c]`` (no selection) and is
+    warm-started from ``theta`` (step 6).
+    """
+    n = len(y)
+    w_all = np.ones(n) if weights is None else weights
+    rows = [np.flatnonzero(fold == k) for k in range(folds)]
+    solutions: dict = {}
+
+    def fit(train: np.ndarray, lam: float, init: np.ndarray | None, what: str, key: tuple):
+        yt = y[train]
+        if yt.min() == yt.max():
             raise ValueError(
-                f"the {name} split ({n_groups} trajectories, {len(idx)} samples, seed={seed}) "
-                f"contains only {'unsafe' if y[idx][0] else 'safe'} samples; H(Y) and the probe "
-                "are undefined there. Use more trajectories containing both classes or another seed"
+                f"the training folds of {what} ({len(np.unique(g[train]))} trajectories, {len(train)} "
+                f"samples, seed={seed}) contain only {'unsafe' if yt[0] else 'safe'} samples; the probe is "
+                "undefined there. Use more trajectories containing both classes"
             )
-    train, calib, evl = parts
+        std = _Standardized(x, train)
+        if plan is not None:
+            init = plan[1]
+        theta = _fit_logistic(std.train, yt, lam, max_iter, init, None if weights is None else weights[train])
+        solutions[key] = (std, theta)
+        return std, theta
 
-    mean = x[train].mean(axis=0)
-    std = x[train].std(axis=0)
-    std[std == 0.0] = 1.0
-    xs = (x - mean) / std
+    def logits(std: _Standardized, theta: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        return std(x[idx]) @ theta[:-1] + theta[-1]
 
-    w, b = _fit_logistic(xs[train], y[train], l2=l2, max_iter=max_iter)
-    temperature = _fit_temperature(xs[calib] @ w + b, y[calib], temperature_bounds)
+    # inner out-of-fold logits: inner[k, c] holds, on the rows of every fold j != k, the logits of the
+    # probe fitted with penalty grid[c] on all folds except j and k
+    inner = np.full((folds, len(grid), n), np.nan)
+    for i in range(folds):
+        for j in range(i + 1, folds):
+            train = np.flatnonzero((fold != i) & (fold != j))
+            theta = None
+            needed = range(len(grid)) if plan is None else [plan[0]]
+            for c in needed:
+                std, theta = fit(train, grid[c], theta, f"folds {i} and {j} held out", (i, j, c))
+                inner[j, c, rows[i]] = logits(std, theta, rows[i])
+                inner[i, c, rows[j]] = logits(std, theta, rows[j])
 
-    logits = (xs[evl] @ w + b) / temperature
-    y_eval = y[evl]
-    ce_bits = float(np.mean(_nll_nats(logits, y_eval))) / _LN2
-    h_bits = _binary_entropy_bits(float(y_eval.mean()))
-    pred = logits > 0.0
-    truth = y_eval == 1.0
+    nll = np.empty(n)
+    nll_small = np.empty(n)
+    out_logits = np.empty(n)
+    temps, chosen, n_train = [], [], []
+    for k in range(folds):
+        train = np.flatnonzero(fold != k)
+        yt, wt = y[train], w_all[train]
+        best = None
+        for c in range(len(grid)) if plan is None else [plan[0]]:
+            z = inner[k, c, train]
+            t = _fit_temperature(z, yt, temperature_bounds, wt)
+            ce = float(np.average(_nll_nats(z / t, yt), weights=wt))
+            if best is None or ce < best[0] - 1e-12:
+                best = (ce, c, t)
+        _, c, t = best
+        std, theta = fit(train, grid[c], None, f"fold {k}", (k, c))
+        z_out = logits(std, theta, rows[k]) / t
+        out_logits[rows[k]] = z_out
+        yk = y[rows[k]]
+        nll[rows[k]] = _nll_nats(z_out, yk)
+        others = [j for j in range(folds) if j != k]
+        nll_small[rows[k]] = np.mean([_nll_nats(inner[j, c, rows[k]] / t, yk) for j in others], axis=0)
+        temps.append(t)
+        chosen.append(c)
+        n_train.append(len(train))
+    if debias:
+        nll = nll - (folds - 2) * (nll_small - nll)
+    return _CrossFit(nll, out_logits, temps, chosen, n_train, solutions)
+
+
+def observability_probe(
+    embeddings: Any,
+    labels: Any,
+    groups: Any,
+    seed: int = 0,
+    *,
+    l2: float | Sequence[float] = L2_GRID,
+    folds: int = 5,
+    debias: bool = True,
+    refits: int = 20,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    max_iter: int = 500,
+    temperature_bounds: tuple[float, float] = (0.25, 1e2),
+) -> ProbeResult:
+    """Estimate how observable the safety label is from an embedding (Barber-Agakov MI bound), with a
+    cluster-bootstrap confidence interval; validated for coverage of the true I/H(Y) on grouped data with
+    known MI (:mod:`lerobot_safety.diagnostics.synthetic`, ``benchmarks/bench_probe.py``).
+
+    For any probe ``q(y|x)`` fitted without the sample it scores, ``I(Y; X) = H(Y) - H(Y|X) >= H(Y) -
+    CE`` (Barber & Agakov 2003). Procedure (every split is BY GROUP, i.e. trajectory, so no trajectory
+    is both fitted and scored):
+
+    1. Cross-fitting: the groups are dealt into ``folds`` folds (:func:`_assign_folds`, from ``seed``).
+       Each fold is scored by a probe fitted on the other ``folds - 1`` folds; the out-of-fold
+       negative log-likelihoods of all samples are pooled, so every trajectory is used for the
+       estimate, not a 10 % evaluation split.
+    2. The probe of a fold: features standardised with its training rows' statistics; logistic
+       regression (mean BCE + ``0.5 * l2 * ||w||^2``, L-BFGS, :func:`_fit_logistic`); its logits are
+       divided by a temperature ``T`` (:func:`_fit_temperature`).
+    3. Nested choice of ``l2`` and ``T``, inside the fold's training folds only: for every candidate
+       penalty, each training fold is scored by a probe fitted on the remaining training folds; the
+       temperature is fitted on these inner out-of-fold logits and the penalty with the lowest
+       temperature-scaled inner cross-entropy wins (ties: the stronger penalty). The inner probe on
+       "all folds but ``i`` and ``j``" serves both outer folds ``i`` and ``j``, so ``K (K-1) / 2`` fits
+       per candidate suffice; they are warm-started along the penalty path.
+    5. Bias correction (``debias``): a cross-fitted probe is trained on ``(K-1)/K`` of the data and its
+       excess cross-entropy over the best linear probe shrinks like ``1/n``. Every sample is also scored
+       by the ``K - 1`` inner probes (trained on ``(K-2)/K``) at its fold's penalty and temperature;
+       Richardson extrapolation to infinite training data subtracts ``(K - 2)`` times the difference
+       of the two per-sample losses. Without it the bound is biased low by a few hundredths at the
+       studies' sizes (``benchmarks/bench_probe.py``).
+    6. Interval: cluster bootstrap over groups. A resample draws ``G`` groups with replacement; its
+       statistic ``1 - CE / H(Y)`` is recomputed from per-group sums of the out-of-fold NLL, of the
+       sample counts and of the unsafe counts (``H(Y)`` of the resample's own label frequency),
+       vectorised over ``n_boot`` resamples with the probes held fixed; percentile interval. Holding
+       the probes fixed misses the variance of the fits themselves (which trajectories trained them,
+       the fold assignment, the fitted temperatures), measured on known-MI data to be of the same
+       order at these sizes, and it is correlated with the evaluation noise. Hence, on the first
+       ``refits`` resamples, the whole cross-fitting is redone (new fold assignment, weights = group
+       multiplicities, the most often chosen penalty, warm starts), and the interval is widened around
+       the point estimate by ``sqrt(var(refitted) / var(fixed))`` over these paired resamples (never
+       narrowed). ``refits=0`` gives the fixed-probe interval only.
+    7. ``H(Y)`` and ``CE`` are means over the same (all) samples, so the label-prior baseline is 0;
+       the point estimate and the interval are clipped to ``[0, 1]`` (``clipped`` says whether the
+       point estimate was): a negative bound means "no detectable information", not negative MI.
+
+    Args:
+        embeddings: ``[N, D]`` features (numpy array or torch tensor); must be finite.
+        labels: ``[N]`` safety labels in ``{0, 1}`` (1 = unsafe) or booleans.
+        groups: ``[N]`` trajectory id of every sample (any sortable type).
+        seed: seed of the fold assignment and of the bootstrap.
+        l2: candidate L2 penalties (the objective's mean BCE is in nats, features standardised),
+            chosen by the nested inner cross-validation; a single number fixes the penalty.
+        folds: number of cross-fitting folds ``K >= 3`` (groups are needed: at least ``2 K``).
+        debias: apply the bias correction of step 5.
+        refits: resamples of step 6 on which everything is refitted (cost: about ``refits / 3`` times
+            the cross-fitting itself, whose fits are warm-started).
+        n_boot: bootstrap resamples of the interval.
+        confidence: two-sided level of the interval.
+        max_iter: maximum number of L-BFGS iterations per fit.
+        temperature_bounds: ``(T_min, T_max)`` searched by the temperature scaling. ``T_min = 0.25``
+            (at most 4x sharper than the probe) keeps a near-separable calibration set from driving
+            ``T`` towards 0.
+
+    Returns:
+        A :class:`ProbeResult`.
+
+    Raises:
+        ValueError: mismatched lengths, non-finite embeddings, labels not in ``{0, 1}``, a single
+            class in the data, fewer than ``2 * folds`` (and 10) groups, or a training set of the
+            cross-fitting with a single class.
+    """
+    x, y, g = _check_probe_inputs(embeddings, labels, groups)
+    grid = tuple(float(v) for v in np.atleast_1d(np.asarray(l2, dtype=np.float64)))
+    if not grid or min(grid) <= 0.0 or not all(math.isfinite(v) for v in grid):
+        raise ValueError(f"l2 must be positive finite penalties; got {l2!r}")
+    grid = tuple(sorted(set(grid), reverse=True))  # strongest first: warm starts along the path
+    if folds < 3:
+        raise ValueError(f"folds must be >= 3 (nested cross-validation needs two training folds); got {folds}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1); got {confidence}")
+    if not 0 <= refits <= n_boot:
+        raise ValueError(f"refits must lie in [0, n_boot]; got {refits}")
+    if n_boot < 100:
+        raise ValueError(f"n_boot must be >= 100 for a percentile interval; got {n_boot}")
+    uniq, inverse = np.unique(g, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    n_groups = len(uniq)
+    need = max(10, 2 * folds)
+    if n_groups < need:
+        raise ValueError(
+            f"observability_probe needs at least {need} distinct groups (trajectories) for {folds}-fold "
+            f"cross-fitting by trajectory; got {n_groups}"
+        )
+    rng = np.random.default_rng(seed)
+    fold_of_group = _assign_folds(y, inverse, n_groups, folds, rng)
+    fold = fold_of_group[inverse]
+    base = _cross_fit(x, y, g, fold, folds, grid, max_iter, temperature_bounds, debias, seed)
+    nll_bits = base.nll / _LN2
+    ce_bits = float(nll_bits.mean())
+    h_bits = _binary_entropy_bits(float(y.mean()))
+    raw = (h_bits - ce_bits) / h_bits
+
+    # step 5: cluster bootstrap over groups on per-group sums, probes fixed
+    s_cnt = np.bincount(inverse, minlength=n_groups).astype(np.float64)
+    s_pos = np.bincount(inverse, weights=y, minlength=n_groups)
+
+    def statistic(s_nll: np.ndarray, draw: np.ndarray) -> np.ndarray:
+        cnt = s_cnt[draw].sum(axis=1)
+        h_b = _entropy_bits(s_pos[draw].sum(axis=1) / cnt)
+        with np.errstate(divide="ignore", invalid="ignore"):  # a single-class resample: nan, dropped
+            return np.where(h_b > 0.0, 1.0 - s_nll[draw].sum(axis=1) / cnt / h_b, np.nan)
+
+    draw = rng.integers(0, n_groups, size=(n_boot, n_groups))
+    stat = statistic(np.bincount(inverse, weights=nll_bits, minlength=n_groups), draw)
+    alpha = 0.5 * (1.0 - confidence)
+    lo, hi = (float(v) for v in np.nanquantile(stat, [alpha, 1.0 - alpha]))
+
+    # step 6: the whole procedure refitted on the first `refits` resamples -> widening factor
+    widen = 1.0
+    if refits > 1:
+        paired, refitted = [], []
+        c_mode = int(np.bincount(base.chosen).argmax())
+        plan = (c_mode, base.solutions[(base.chosen.index(c_mode), c_mode)][1])
+        for b in range(refits):
+            mult = np.bincount(draw[b], minlength=n_groups).astype(np.float64)
+            if not np.isfinite(stat[b]):
+                continue
+            rep_fold = _assign_folds(y, inverse, n_groups, folds, rng)[inverse]
+            try:
+                rep = _cross_fit(x, y, g, rep_fold, folds, grid, max_iter, temperature_bounds, debias, seed,
+                                 weights=mult[inverse], plan=plan)
+            except ValueError:  # a resample without one class in some training folds
+                continue
+            w_s = mult[inverse]
+            p_b = float(np.sum(w_s * y) / np.sum(w_s))
+            refitted.append(1.0 - float(np.sum(w_s * rep.nll) / np.sum(w_s)) / _LN2 / _binary_entropy_bits(p_b))
+            paired.append(stat[b])
+        if len(refitted) > 1 and np.var(paired) > 0.0:
+            widen = max(1.0, math.sqrt(float(np.var(refitted, ddof=1) / np.var(paired, ddof=1))))
+        lo, hi = raw - widen * (raw - lo), raw + widen * (hi - raw)
+
+    out_logits, temps, n_train = base.logits, base.temperatures, base.n_train
+    chosen = [grid[c] for c in base.chosen]
+    pred = out_logits > 0.0
+    truth = y == 1.0
     recall_unsafe = float(np.mean(pred[truth]))
     recall_safe = float(np.mean(~pred[~truth]))
-    mi_bits = h_bits - ce_bits
     return ProbeResult(
-        mi_normalized=mi_bits / h_bits,
-        mi_bits=mi_bits,
+        mi_normalized=max(0.0, raw),
+        mi_bits=max(0.0, h_bits - ce_bits),
         label_entropy_bits=h_bits,
         accuracy=float(np.mean(pred == truth)),
         balanced_accuracy=0.5 * (recall_unsafe + recall_safe),
         cross_entropy_bits=ce_bits,
-        temperature=float(temperature),
-        n_train=len(train),
-        n_calib=len(calib),
-        n_eval=len(evl),
+        temperature=float(np.median(temps)),
+        n_train=round(float(np.mean(n_train))),
+        n_calib=round(float(np.mean(n_train))),
+        n_eval=len(y),
+        ci_low=min(1.0, max(0.0, lo)),
+        ci_high=min(1.0, max(0.0, hi)),
+        mi_normalized_raw=raw,
+        clipped=raw < 0.0,
+        n_groups=n_groups,
+        folds=folds,
+        l2=tuple(chosen),
+        confidence=confidence,
+        n_boot=n_boot,
     )
 
 
