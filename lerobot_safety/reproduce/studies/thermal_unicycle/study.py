@@ -51,7 +51,9 @@ class Profile:
     hj_steps: int = 1200
     closed_loop_episodes: int = 20
     episode_length: int = 200
-    probe_seeds: int = 5
+    # Fold assignments of the cross-fitted observability probe; every held-out trajectory is scored once per
+    # seed and the first seed's refits give the interval, so one seed already uses all the data.
+    probe_seeds: int = 1
     rollout_max_windows: int = 2000
     demo_episodes: int = 40
     nominal_steps: int = 600
