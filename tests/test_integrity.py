@@ -9,7 +9,6 @@ import subprocess
 import pytest
 import torch
 from conftest import cli, cli_env
-from lerobot_safety.hj.checkpoint import load_hj_networks, save_hj_networks
 from test_shield import parts  # noqa: F401  (a fixture: the tiny nominal and world model)
 
 import lerobot_safety.policies  # noqa: F401  (registers our policy types)
@@ -20,6 +19,7 @@ from lerobot_safety.checkpoints import (
     write_weights_manifest,
 )
 from lerobot_safety.evaluation import EpisodeRecord
+from lerobot_safety.hj.checkpoint import load_hj_networks, save_hj_networks
 from lerobot_safety.hj.networks import HJNetworks
 from lerobot_safety.policies.hj_filter.configuration_hj_filter import HJFilterConfig
 from lerobot_safety.policies.hj_filter.modeling_hj_filter import HJFilterPolicy

@@ -31,13 +31,14 @@ UNSAFE_COLOR = "tab:red"
 THRESHOLD_COLOR = "black"
 
 
-def _new_figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
+    """A matplotlib figure on the Agg canvas (no display, no global pyplot state)."""
     fig = Figure(figsize=(width, height), constrained_layout=True)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, path: str | Path) -> Path:
+def save_figure(fig: Figure, path: str | Path) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, format="png", dpi=100)
@@ -88,7 +89,7 @@ def plot_intervention_histogram(
     """
     series = {name: _finite_1d(v) for name, v in values_by_method.items()}
     edges = _shared_bins(list(series.values()), bins, None)
-    fig = _new_figure(7.0, 4.5)
+    fig = new_figure(7.0, 4.5)
     ax = fig.add_subplot()
     for name, vals in series.items():
         ax.hist(vals, bins=edges, histtype="step", linewidth=2.0, label=f"{name} (n={vals.size})")
@@ -100,7 +101,7 @@ def plot_intervention_histogram(
     ax.set_title(title or f"True {quantity} at the moment of intervention")
     if series or threshold is not None:
         ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_failure_probability_histogram(
@@ -128,7 +129,7 @@ def plot_failure_probability_histogram(
     """
     p = to_numpy(probs).astype(np.float64).reshape(-1)
     edges = np.linspace(0.0, 1.0, bins + 1)
-    fig = _new_figure(7.0, 4.5)
+    fig = new_figure(7.0, 4.5)
     ax = fig.add_subplot()
     if labels is None:
         ax.hist(p, bins=edges, color="tab:blue", alpha=0.8, label=f"all (n={p.size})")
@@ -144,7 +145,7 @@ def plot_failure_probability_histogram(
     ax.set_ylabel("count")
     ax.set_title(title)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_rate_bars(
@@ -167,7 +168,7 @@ def plot_rate_bars(
         continuity_correction: passed to :func:`wilson_interval`.
     """
     names = list(rates)
-    fig = _new_figure(max(4.0, 1.2 * len(names) + 2.0), 4.5)
+    fig = new_figure(max(4.0, 1.2 * len(names) + 2.0), 4.5)
     ax = fig.add_subplot()
     if names:
         counts = [(int(s), int(n)) for s, n in (rates[k] for k in names)]
@@ -188,7 +189,7 @@ def plot_rate_bars(
     ax.set_xlabel("condition")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _frames(frames: Any, name: str) -> np.ndarray:
@@ -231,7 +232,7 @@ def plot_frame_strips(
         )
     if steps == 0:
         raise ValueError("plot_frame_strips needs at least one frame")
-    fig = _new_figure(1.6 * steps + 1.0, 3.8)
+    fig = new_figure(1.6 * steps + 1.0, 3.8)
     axes = fig.subplots(2, steps, squeeze=False)
     for row, (frames, flags, kind) in enumerate(((real, true, "true"), (imagined, pred, "pred"))):
         for t in range(steps):
@@ -244,4 +245,4 @@ def plot_frame_strips(
                          color=UNSAFE_COLOR if unsafe else SAFE_COLOR)
         axes[row, 0].set_ylabel("real" if row == 0 else "imagined")
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -1,4 +1,4 @@
-"""Closed-loop plots shared by every env: the privileged safety quantity over time, figure helpers."""
+"""Closed-loop plots shared by every env: the privileged safety quantity over time."""
 
 from __future__ import annotations
 
@@ -7,24 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_safety.diagnostics.plots import new_figure, save_figure
 from lerobot_safety.envs.base import SafetySpec
-
-
-def new_figure(width: float, height: float):
-    """A matplotlib figure on the Agg canvas (no display, no global pyplot state)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height), constrained_layout=True)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def save_figure(fig, path: str | Path, dpi: int = 100) -> Path:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png", dpi=dpi)
-    return out
 
 
 def plot_quantity(ax, records: Sequence, safety: SafetySpec) -> list:

@@ -12,8 +12,9 @@ def plot_episodes(records: Sequence, path: str | Path, n: int = 4) -> Path:
     """Left: ``(px, py)`` paths with the hot disk; right: heat vs time with the threshold."""
     from matplotlib.patches import Circle
 
+    from lerobot_safety.diagnostics.plots import new_figure, save_figure
     from lerobot_safety.envs.thermal_unicycle import ENV_SPEC
-    from lerobot_safety.evaluation.plots import new_figure, plot_quantity, save_figure
+    from lerobot_safety.evaluation.plots import plot_quantity
 
     fig = new_figure(11, 4.5)
     ax_xy, ax_q = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
