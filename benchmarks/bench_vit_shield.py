@@ -24,6 +24,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_safety.policies.safety_vit_wm.configuration_safety_vit_wm import CPU_PROFILE, SafetyViTWMConfig
 from lerobot_safety.policies.safety_vit_wm.modeling_safety_vit_wm import SafetyViTWMPolicy
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
+from lerobot_safety.world_models.base import wm_steps
 
 STATE_DIM, ACTION_DIM, CHUNK = 8, 7, 16
 
@@ -62,7 +63,7 @@ def main() -> None:
             z = wm.filter_step(latent, obs, prev)
             return mps_verdict(chunk_max_failure_probability(wm, z, chunk, action_stride=wm.frame_skip), 0.5)
 
-        steps = len(range(0, CHUNK, wm.frame_skip))
+        steps = wm_steps(CHUNK, wm.frame_skip)
         t_filter = timed(lambda: wm.filter_step(latent, obs, prev), args.repeats)
         t_decide = timed(decide, args.repeats)
         diffusion = build_diffusion(size)

@@ -51,7 +51,7 @@ def add_parsers(sub) -> None:
     sh.add_argument("--eps", type=float, default=None, help="MPS threshold on max_k p_fail (calibrate it!)")
     sh.add_argument("--q-eps", type=float, default=None, help="least-restrictive threshold on Q (default 0.3)")
     sh.add_argument("--n-execute", type=int, default=None, help="actions executed per accepted chunk (default 8)")
-    sh.add_argument("--action-stride", type=int, default=None, help="world-model frame skip (default 1)")
+    sh.add_argument("--action-stride", type=int, default=None, help="the world model's frame skip (default: read from it; another value is an error)")
     sh.add_argument("--device", default=None)
     sh.add_argument("--out", required=True)
     sh.set_defaults(func=_cmd_shield)

@@ -1,8 +1,10 @@
 r"""Model-predictive shielding (MPS): accept a nominal action chunk only if the world model predicts it safe.
 
 At a replanning point with filtered latent :math:`z_t`, a nominal chunk :math:`a_t, \dots, a_{t+H-1}` is
-rolled through the world model open loop (optionally every ``action_stride``-th action, for a world model
-trained at a lower rate than the policy), giving :math:`z_{t+1}, \dots, z_{t+K}`. With
+rolled through the world model open loop, giving :math:`z_{t+1}, \dots, z_{t+K}`. For a world model with
+``frame_skip = k > 1`` (``action_stride`` here, which must equal it) only the actions at world-model steps
+enter the rollout, every ``k``-th (:func:`~lerobot_safety.world_models.base.subsample_actions`), and the
+imagined latents are ``k`` env steps apart. With
 :math:`p_{fail}(z) = \sigma(-l(z) / \tau)` (``l`` the failure margin, unsafe iff ``l < 0``; ``tau`` a
 temperature), the chunk is **accepted** iff
 
@@ -20,17 +22,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_safety.world_models.base import LatentWorldModel, failure_probability
+from lerobot_safety.world_models.base import LatentWorldModel, failure_probability, subsample_actions
 
 __all__ = ["ChunkVerdict", "chunk_max_failure_probability", "failure_probability", "mps_verdict", "subsample_chunk"]
 
-
-def subsample_chunk(chunk: Tensor, action_stride: int, horizon: int | None = None) -> Tensor:
-    """Every ``action_stride``-th action of ``chunk [..., H, A]`` (first included), at most ``horizon``."""
-    if action_stride < 1:
-        raise ValueError(f"action_stride must be >= 1, got {action_stride}")
-    out = chunk[..., ::action_stride, :]
-    return out if horizon is None else out[..., :horizon, :]
+subsample_chunk = subsample_actions  # (the one env-step -> world-model-step helper, under its MPS name)
 
 
 @torch.no_grad()
@@ -41,12 +37,20 @@ def chunk_max_failure_probability(
     temperature: float = 1.0,
     action_stride: int = 1,
     horizon: int | None = None,
+    phase: int = 0,
+    executed: Tensor | None = None,
 ) -> Tensor:
     """Worst predicted failure probability of each candidate chunk.
 
     ``latent``: filtered latents ``[B, D]`` of any :class:`LatentWorldModel`; ``chunks``: normalised
-    world-model actions ``[B, H, A]`` or ``[B, C, H, A]`` (``C`` candidates per state). Returns ``[B]`` or
-    ``[B, C]``.
+    world-model actions ``[B, H, A]`` or ``[B, C, H, A]`` (``C`` candidates per state), one per env step
+    from now on. Returns ``[B]`` or ``[B, C]``. ``action_stride``: the world model's ``frame_skip``;
+    ``horizon``: at most that many imagined (world-model) steps.
+
+    ``phase``: env steps from ``latent``'s observation to now (``0 <= phase < action_stride``; a shield that
+    replans between two world-model steps). Then ``executed [B, A]``, the action taken at ``latent``'s step
+    (the first env action after it, the one the next world-model step takes), opens every rollout, followed
+    by the chunk's actions at the coming world-model steps, so the imagined latents stay on the model's clock.
     """
     single = chunks.dim() == 3
     if single:
@@ -54,7 +58,14 @@ def chunk_max_failure_probability(
     if chunks.dim() != 4:
         raise ValueError(f"chunks must be [B, H, A] or [B, C, H, A], got {tuple(chunks.shape)}")
     batch, cands = chunks.shape[:2]
-    actions = subsample_chunk(chunks, action_stride, horizon)
+    actions = subsample_actions(chunks, action_stride, None, phase)
+    if phase > 0:
+        if executed is None or executed.shape != (batch, chunks.shape[-1]):
+            raise ValueError(f"phase {phase} > 0 needs the executed world-model action [B, A] = "
+                             f"{[batch, chunks.shape[-1]]}, got {None if executed is None else tuple(executed.shape)}")
+        first = executed.to(actions)[:, None, None].expand(batch, cands, 1, actions.shape[-1])
+        actions = torch.cat([first, actions], 2)
+    actions = actions if horizon is None else actions[:, :, :horizon]
     if actions.shape[2] == 0:
         raise ValueError("empty action chunk: nothing to roll out")
     start = latent.repeat_interleave(cands, dim=0)

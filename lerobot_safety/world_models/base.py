@@ -20,7 +20,14 @@ Action convention (the datasets'): frame ``t`` holds ``o_t`` and the action ``a_
 =====================================  ===========================================================
 
 Modality names map to dataset keys with :func:`modality_key` (``"rgb" -> observation.images.rgb``,
-``"state" -> observation.state``). ``frame_skip`` is the number of env steps per world-model step.
+``"state" -> observation.state``).
+
+Frame skip: ``frame_skip = k`` env steps make one world-model step. The model's step from the observation at
+env step ``t`` to the one at ``t + k`` takes the single action ``a_t``, the *first* env action executed after
+``o_t`` (the training windows of the datasets sample frames and actions at the same offsets ``k * i``, so
+``a_{t+1} .. a_{t+k-1}`` are never seen: the "every other action" convention for ``k = 2``). Every
+conversion between env steps and world-model steps goes through :func:`is_wm_step`, :func:`wm_steps` and
+:func:`subsample_actions`.
 """
 
 from __future__ import annotations
@@ -31,7 +38,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["STATE_MODALITY", "LatentWorldModel", "failure_probability", "modality_key"]
+__all__ = ["STATE_MODALITY", "LatentWorldModel", "failure_probability", "is_wm_step", "modality_key",
+           "subsample_actions", "wm_steps"]
 
 STATE_MODALITY = "state"
 """Name of the proprioceptive vector modality (``observation.state``)."""
@@ -47,6 +55,40 @@ def failure_probability(margin: Tensor, temperature: float = 1.0) -> Tensor:
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
     return torch.sigmoid(-margin / temperature)
+
+
+def _check_frame_skip(frame_skip: int) -> int:
+    if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
+        raise ValueError(f"frame_skip must be an int >= 1, got {frame_skip!r}")
+    return frame_skip
+
+
+def is_wm_step(env_steps_since: int, frame_skip: int) -> bool:
+    """Whether an env step ``env_steps_since`` env steps after the last world-model step is a world-model step
+    (``0``: the last one itself, e.g. the first step of an episode; then every ``frame_skip``-th)."""
+    return env_steps_since % _check_frame_skip(frame_skip) == 0
+
+
+def wm_steps(env_steps: int, frame_skip: int, phase: int = 0) -> int:
+    """World-model steps among ``env_steps`` consecutive env actions whose first is ``phase`` env steps after a
+    world-model step: ``len(subsample_actions(...))``, ``ceil(env_steps / frame_skip)`` for ``phase = 0``."""
+    k = _check_frame_skip(frame_skip)
+    first = (-phase) % k
+    return max(0, -(-(env_steps - first) // k))
+
+
+def subsample_actions(actions: Tensor, frame_skip: int, horizon: int | None = None, phase: int = 0) -> Tensor:
+    """The world-model actions of consecutive env actions ``actions [..., H, A]``: every ``frame_skip``-th one,
+    those executed at world-model steps, at most ``horizon`` of them.
+
+    ``phase``: env steps from the last world-model step to ``actions[..., 0, :]`` (``0 <= phase < frame_skip``);
+    the first selected index is ``(-phase) % frame_skip``, so ``phase = 0`` gives ``actions[..., ::frame_skip, :]``.
+    """
+    k = _check_frame_skip(frame_skip)
+    if not 0 <= phase < k:
+        raise ValueError(f"phase must lie in [0, frame_skip = {k}), got {phase}")
+    out = actions[..., (-phase) % k :: k, :]
+    return out if horizon is None else out[..., :horizon, :]
 
 
 class LatentWorldModel(ABC):

@@ -55,8 +55,10 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
     eps: float = 0.5
     enabled: bool = True
     n_execute: int = 8
-    action_stride: int = 1
-    rollout_horizon: int | None = None
+    # The world model's frame_skip (env steps per world-model step): null takes it from the world model; a
+    # value that contradicts it is an error (see resolve_action_stride).
+    action_stride: int | None = None
+    rollout_horizon: int | None = None  # at most this many imagined world-model steps (null: the whole chunk)
     p_fail_temperature: float = 1.0
     # Input envelope: an observation value or a nominal action further than envelope_margin x (max - min)
     # outside the [min, max] of the world model's training data (its saved dataset statistics, per key and
@@ -76,11 +78,22 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         if (self.mode == "least_restrictive" or self.fallback == "hj") and self.hj_path is None:
             raise ValueError(f"mode={self.mode!r} / fallback={self.fallback!r} needs hj_path (a trained HJ filter)")
-        if self.n_execute < 1 or self.action_stride < 1:
-            raise ValueError("n_execute and action_stride must be >= 1")
+        if self.n_execute < 1 or (self.action_stride is not None and self.action_stride < 1):
+            raise ValueError("n_execute and action_stride must be >= 1 (action_stride null: the world model's)")
         check_eps(self.eps)
         if self.envelope_margin is not None and not self.envelope_margin >= 0:
             raise ValueError(f"envelope_margin must be >= 0 or null, got {self.envelope_margin!r}")
+
+    def resolve_action_stride(self, frame_skip: int) -> int:
+        """Set ``action_stride`` to the world model's ``frame_skip`` (if null) and return it; refuse another value."""
+        if self.action_stride is not None and self.action_stride != frame_skip:
+            raise ValueError(
+                f"action_stride={self.action_stride} contradicts the world model's frame_skip={frame_skip} (env steps "
+                f"per world-model step): the shield must filter and imagine on the model's clock; leave "
+                f"action_stride unset (null) to take it from the world model"
+            )
+        self.action_stride = int(frame_skip)
+        return self.action_stride
 
     def validate_features(self) -> None:
         if self.nominal_path is None or self.world_model_path is None:

@@ -5,12 +5,25 @@ Per control step (batch of ``B`` envs, env units in and out):
 1. check the observation: every key the nominal and the world model read is present, a float32 tensor of
    the configured shape, finite, and inside the world model's training envelope (the saved dataset
    statistics' per-channel ``[min, max]`` widened by ``envelope_margin`` times its width);
-2. update the world model's filtered latent with this observation and the previously executed action;
+2. at a world-model step, update the world model's filtered latent with this observation (see below);
 3. ``mps``: where an env has no certified actions queued, take the nominal's whole predicted chunk, roll
-   it through the world model and queue its first ``n_execute`` actions iff ``max_k p_fail < eps``;
+   it through the world model (its actions at world-model steps) and queue its first ``n_execute``
+   actions iff ``max_k p_fail < eps``;
    ``least_restrictive``: filter the nominal's next action with ``Q(z, a_nom) > q_eps``; a nominal action
    outside the training actions' envelope is a fault like a NaN;
 4. execute a queued / certified action, or the fallback.
+
+**Frame skip.** A world model with ``frame_skip = k`` (:attr:`LatentWorldModel.frame_skip`; the shield's
+``action_stride`` is it) takes one step per ``k`` env steps, so the shield filters only every ``k``-th env
+step, counted from the first step of an episode (or of a fresh latent after a fault). The previous action
+fed to the filter is the **first** env action executed after the last filtered observation, ``a_t`` for the
+step ``o_t -> o_{t+k}``: the world model's training windows take frames and actions at the same offsets
+``k * i``, so ``a_t`` is the one action of a world-model step it was trained on and ``a_{t+1} .. a_{t+k-1}``
+are never seen (the "every other action" convention for ``k = 2``). A chunk proposed at a world-model step
+is imagined under its every ``k``-th action; one proposed ``p`` env steps later (``0 < p < k``: the queue
+ran out or the fallback acted) is imagined from the last filtered latent under the executed ``a_t``, then
+the chunk's actions at the coming world-model steps (indices ``k - p, 2k - p, ...``), so every imagined
+latent sits on the model's clock. ``k = 1`` (the RSSM) filters and imagines every step.
 
 **Fails closed**: a missing modality, a NaN, a shape mismatch, an empty chunk or any exception inside the
 nominal, the world model or the filter makes the shield execute the fallback (and, if even the fallback
@@ -41,6 +54,7 @@ from torch import Tensor
 from lerobot_safety.checkpoints import CheckpointIntegrityError, sha256_file
 from lerobot_safety.shields.mps import chunk_max_failure_probability, mps_verdict
 from lerobot_safety.shields.nominal import NominalChunker, load_policy_strict
+from lerobot_safety.world_models.base import is_wm_step
 from lerobot_safety.world_models.loading import load_world_model
 
 from .configuration_safety_shield import SafetyShieldConfig, check_eps
@@ -193,6 +207,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
         if config.hj_path is not None:
             self._load_hj(Path(config.hj_path), device)
         self._check_compatible()
+        self.frame_skip = config.resolve_action_stride(int(self.wm.model.frame_skip))
         self.action_dim = int(self.wm.action_feature.shape[0])
         stats = self._wm_normalizer.stats
         self._envelope = training_envelope(stats, self.required_inputs, config.envelope_margin)
@@ -290,7 +305,8 @@ class SafetyShieldPolicy(PreTrainedPolicy):
         self._queue: Tensor | None = None  # [B, n_execute, A] certified env-unit actions
         self._queue_len: Tensor | None = None  # [B] actions left in the queue
         self._queue_fill: Tensor | None = None  # [B] actions queued at the last acceptance
-        self._prev_wm_action: Tensor | None = None
+        self._since_wm: int | None = None  # env steps since the last filtered (world-model) step
+        self._wm_action: Tensor | None = None  # [B, A] normalised: the first action executed since then
         self._last_action: Tensor | None = None
         self._step = 0
         self.decision_log = []
@@ -324,9 +340,11 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             self._latent = None
             self.chunker.reset()
             self._queue = self._queue_len = self._queue_fill = None
-            self._prev_wm_action = None
+            self._since_wm = self._wm_action = None
         else:
-            self._prev_wm_action = self._to_wm(action)
+            if self._since_wm == 0:  # the action of this world-model step (see the module docstring)
+                self._wm_action = self._to_wm(action)
+            self._since_wm += 1
         self._last_action = action.detach().cpu()
         self._step += 1
         self.last_decision = info
@@ -337,8 +355,12 @@ class SafetyShieldPolicy(PreTrainedPolicy):
     def _decide(self, batch: dict[str, Tensor], batch_size: int, info: dict[str, Any]) -> tuple[Tensor, dict]:
         wm_in = self.wm_pre(dict(batch))
         nom_in = self.nominal_pre(dict(batch))
-        self._latent = latent = self.wm.model.filter_step(self._latent, self.wm.model.observations(wm_in),
-                                                          self._prev_wm_action)
+        if self._latent is None or is_wm_step(self._since_wm, self.frame_skip):
+            self._latent = self.wm.model.filter_step(self._latent, self.wm.model.observations(wm_in),
+                                                     self._wm_action)
+            self._since_wm, self._wm_action = 0, None
+        latent = self._latent
+        info["wm_step"] = self._since_wm == 0
         if self.config.mode == "least_restrictive":
             return self._decide_least_restrictive(nom_in, latent, batch_size, info)
         return self._decide_mps(nom_in, latent, batch_size, info)
@@ -366,7 +388,7 @@ class SafetyShieldPolicy(PreTrainedPolicy):
                 check_envelope(ACTION, chunk_env, self._action_envelope, "nominal", NominalFaultError)
             scores = chunk_max_failure_probability(
                 self.wm.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
-                cfg.action_stride, cfg.rollout_horizon,
+                self.frame_skip, cfg.rollout_horizon, phase=self._since_wm, executed=self._wm_action,
             ).cpu()
             verdict = mps_verdict(scores, check_eps(cfg.eps) if cfg.enabled else 1.0)  # never eps >= 1 enabled
             n = min(cfg.n_execute, chunk_env.shape[1])
