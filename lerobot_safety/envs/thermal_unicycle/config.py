@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_safety.envs.config_base import SafetyEnvConfig
 
 GYM_ID = "lerobot_safety/ThermalUnicycle-v0"
 
 
 @EnvConfig.register_subclass("thermal_unicycle")
 @dataclass
-class ThermalUnicycleEnv(EnvConfig):
+class ThermalUnicycleEnv(SafetyEnvConfig):
     """Thermal Unicycle (METHOD.md case study 1).
 
     The default task is the closed-loop safety test: start inside the hot disk with zero velocity and
@@ -21,44 +21,10 @@ class ThermalUnicycleEnv(EnvConfig):
     Set ``init_distribution=uniform`` for the data-collection distribution.
     """
 
+    gym_id_ = GYM_ID
+    state_dim, action_dim, modalities = 4, 2, ("rgb", "ir")
+
     task: str | None = "ThermalUnicycle-v0"
     fps: int = 20  # dt = 0.05
     episode_length: int = 200
     image_size: int = 128
-    init_distribution: str = "closed_loop"
-    render_mode: str = "rgb_array"
-    features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            "agent_pos": OBS_STATE,
-            "pixels/rgb": f"{OBS_IMAGES}.rgb",
-            "pixels/ir": f"{OBS_IMAGES}.ir",
-        }
-    )
-
-    def __post_init__(self):
-        img = (self.image_size, self.image_size, 3)
-        self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
-            "pixels/rgb": PolicyFeature(type=FeatureType.VISUAL, shape=img),
-            "pixels/ir": PolicyFeature(type=FeatureType.VISUAL, shape=img),
-        }
-
-    @property
-    def package_name(self) -> str:
-        return "lerobot_safety.envs"
-
-    @property
-    def gym_id(self) -> str:
-        return GYM_ID
-
-    @property
-    def gym_kwargs(self) -> dict:
-        return {
-            "image_size": self.image_size,
-            "init_distribution": self.init_distribution,
-            "episode_length": self.episode_length,
-            "render_mode": self.render_mode,
-        }
