@@ -80,7 +80,7 @@ def test_wheel_ships_configs_and_cards_and_imports_from_the_install(installed_wh
     assert proc.returncode == 0, proc.stderr[-4000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert Path(out["file"]).resolve().is_relative_to(site.resolve()), out["file"]
-    # the same configs as in the checkout, with the same contents (tests/test_configs.py parses them)
+    # the same configs as in the checkout, with the same contents (tests/reproduce/test_configs.py parses them)
     checkout = shipped_configs()
     assert out["configs"] == {s: sorted(n) for s, n in checkout.items()}
     assert out["contents"] == {f"{s}/{n}": json.loads(p.read_text()) for s, names in checkout.items()

@@ -225,7 +225,7 @@ def continue_in_new_files(dataset) -> None:
     ``LeRobotDataset.resume`` leaves it in (the last episode as ``meta.episodes[-1]``, no "latest" episode,
     the statistics as read back from ``stats.json``), so the next episode starts new data / metadata / video
     files exactly as after a resume, without re-reading every episode's metadata (which would make
-    recording quadratic in the number of episodes). ``tests/test_durability.py`` checks the resulting
+    recording quadratic in the number of episodes). ``tests/data/test_durability.py`` checks the resulting
     layout against a real resume and fails loudly if LeRobot changes.
     """
     from lerobot.datasets.io_utils import load_stats
