@@ -34,10 +34,15 @@ def check_checkpoint_complete(policy: torch.nn.Module, folder: str | Path) -> No
 
 def load_policy_strict(folder: str | Path, device: str = "cpu") -> tuple[PreTrainedPolicy, Any, Any]:
     """Load ``(policy, preprocessor, postprocessor)`` from a pretrained folder; every weight must be there."""
+    import lerobot_safety.policies  # noqa: F401  (our policy types must be registered to be loaded)
+
     folder = Path(folder)
     if not (folder / "config.json").is_file():
         raise FileNotFoundError(f"{folder} is not a pretrained policy folder (no config.json)")
-    cfg = PreTrainedConfig.from_pretrained(folder)
+    try:
+        cfg = PreTrainedConfig.from_pretrained(folder)
+    except Exception as err:  # JSON / draccus decoding errors name neither the file nor the field's folder
+        raise ValueError(f"{folder / 'config.json'} is not a valid policy config ({type(err).__name__}: {err})") from err
     cfg.pretrained_path = folder
     cfg.device = device
     policy_cls = get_policy_class(cfg.type)
