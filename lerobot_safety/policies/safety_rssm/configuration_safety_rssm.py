@@ -35,6 +35,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES
 
+from lerobot_safety.policies.features import check_modality_feature
 from lerobot_safety.world_models.base import STATE_MODALITY, modality_key
 from lerobot_safety.world_models.rssm import RSSMHyperParams
 
@@ -150,33 +151,15 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
         """
         available = {**(self.input_features or {}), **self.reconstruction_features}
         images = sorted(k.removeprefix(f"{OBS_IMAGES}.") for k, ft in available.items() if ft.type is FeatureType.VISUAL)
+        stride = 2 ** len(self.cnn_multipliers)
         for role, modalities in (("input", self.model_input_modalities), ("reconstruction target", self.reconstruction_targets)):
             for m in modalities:
-                key = modality_key(m)
-                ft = available.get(key)
-                if ft is None:
-                    raise ValueError(
-                        f"{role} modality {m!r} ({key}) is not in the dataset; its image modalities are {images}"
-                        + ("; observation.state is missing" if m == STATE_MODALITY else "")
-                    )
-                expected = FeatureType.STATE if m == STATE_MODALITY else FeatureType.VISUAL
-                if ft.type is not expected:
-                    raise ValueError(f"{key} must be a {expected.value} feature, got {ft.type.value}")
-                if expected is FeatureType.VISUAL:
-                    if len(ft.shape) != 3:
-                        raise ValueError(f"{key} must be a (C, H, W) image, got shape {tuple(ft.shape)}")
-                    _c, h, w = ft.shape
-                    if self.image_size is not None and (h, w) != (self.image_size, self.image_size):
-                        raise ValueError(
-                            f"{key} has images of {h}x{w} but the config expects image_size={self.image_size}: "
-                            f"record the dataset with that --image-size or set --policy.image_size={h}"
-                        )
-                    stride = 2 ** len(self.cnn_multipliers)
-                    if h % stride or w % stride:
-                        raise ValueError(
-                            f"{key} is {h}x{w}; with {len(self.cnn_multipliers)} stride-2 convolutions "
-                            f"(cnn_multipliers={self.cnn_multipliers}) the size must be a multiple of {stride}"
-                        )
+                check_modality_feature(
+                    m, available.get(modality_key(m)), role=role, available=f"its image modalities are {images}",
+                    image_size=self.image_size, multiple=stride,
+                    multiple_reason=f"with {len(self.cnn_multipliers)} stride-2 convolutions (cnn_multipliers="
+                                    f"{self.cnn_multipliers})",
+                )
         if self.output_features is not None and self.output_features:
             act = self.output_features.get(ACTION)
             if act is None or len(act.shape) != 1:

@@ -30,11 +30,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
+from lerobot.configs import NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 
+from lerobot_safety.policies.features import check_modality_feature
 from lerobot_safety.world_models.base import STATE_MODALITY, modality_key
 
 PHASES = ("encoder", "world_model", "failure_head")
@@ -156,22 +157,10 @@ class SafetyViTWMConfig(PreTrainedConfig):
         """Check the dataset's features and prune ``input_features`` to the model inputs."""
         available = dict(self.input_features or {})
         for m in [*self.image_modalities, STATE_MODALITY]:
-            key = modality_key(m)
-            ft = available.get(key)
-            if ft is None:
-                raise ValueError(f"modality {m!r} ({key}) is not in the dataset; it has {sorted(available)}")
-            expected = FeatureType.STATE if m == STATE_MODALITY else FeatureType.VISUAL
-            if ft.type is not expected:
-                raise ValueError(f"{key} must be a {expected.value} feature, got {ft.type.value}")
-            if expected is FeatureType.VISUAL:
-                if len(ft.shape) != 3:
-                    raise ValueError(f"{key} must be a (C, H, W) image, got shape {tuple(ft.shape)}")
-                _c, h, w = ft.shape
-                if self.image_size is not None and (h, w) != (self.image_size, self.image_size):
-                    raise ValueError(f"{key} has {h}x{w} images but image_size={self.image_size}; "
-                                     f"set --policy.image_size={h}")
-                if self.encoder_specs[m] == CONV_ENCODER and (h % self.conv_patch or w % self.conv_patch):
-                    raise ValueError(f"{key} is {h}x{w}, not a multiple of conv_patch={self.conv_patch}")
+            conv = self.encoder_specs.get(m) == CONV_ENCODER
+            check_modality_feature(m, available.get(modality_key(m)), available=f"it has {sorted(available)}",
+                                   image_size=self.image_size, multiple=self.conv_patch if conv else 1,
+                                   multiple_reason=f"for the conv patch encoder (conv_patch={self.conv_patch})")
         if self.output_features:
             act = self.output_features.get(ACTION)
             if act is None or len(act.shape) != 1:
