@@ -28,11 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
 from lerobot_safety.data.labelling import ImageRule
 
-__all__ = ["Demonstrator", "EnvSpec", "EpisodeRate", "SafetySpec"]
+__all__ = ["Demonstrator", "EnvSpec", "EpisodeRate", "SafetyGymEnv", "SafetySpec"]
 
 Demonstrator = Callable[[Mapping[str, Any], Mapping[str, Any]], np.ndarray]
 """A scripted controller for one episode: ``(observation, info) -> action [A]`` (env units)."""
@@ -115,3 +117,44 @@ class EnvSpec:
         if name not in self.demonstrators:
             raise ValueError(f"env {self.name!r} has no demonstrator {name!r}; choose one of {sorted(self.demonstrators)}")
         return self.demonstrators[name](seed, **options)
+
+
+class SafetyGymEnv(gym.Env):
+    """Reset and rollout history shared by our envs.
+
+    ``reset(options={"state": ...})`` starts from a given state (else :meth:`sample_initial_state`), through
+    :meth:`reset_state` (default ``set_state(**state)``); the status of every reset and step goes to the
+    rollout history (:meth:`record`), which only a reset with ``NEW_ROLLOUT_OPTION`` clears (see the module
+    docstring). Subclasses implement ``sample_initial_state(rng)``, ``set_state(...)`` and ``_info(done)``.
+    """
+
+    def sample_initial_state(self, rng: np.random.Generator) -> Any:
+        raise NotImplementedError
+
+    def set_state(self, *args: Any, **kwargs: Any) -> Any:
+        raise NotImplementedError
+
+    def _info(self, done: bool) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def reset_state(self, options: Mapping[str, Any]) -> Any:
+        """The observation after setting the episode's initial state from ``options`` (or a sampled one)."""
+        return self.set_state(**(options.get("state") or self.sample_initial_state(self.np_random)))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        obs = self.reset_state(options)
+        info = self._info(done=False)
+        if options.get(NEW_ROLLOUT_OPTION) or not hasattr(self, "_history"):
+            self._history: list[dict[str, Any]] = []
+        return obs, self.record(info)
+
+    def record(self, info: dict[str, Any]) -> dict[str, Any]:
+        """Append a status to the rollout history; returns it."""
+        self._history.append(info)
+        return info
+
+    def rollout_history(self) -> list[dict[str, Any]]:
+        """Privileged status after the rollout's reset and after every step since (for evaluation)."""
+        return list(self._history)

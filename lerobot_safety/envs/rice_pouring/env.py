@@ -43,12 +43,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
-from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
+from lerobot_safety.envs.base import SafetyGymEnv
 from lerobot_safety.envs.fr3 import CameraMount, EndEffectorController, FR3Scene, SceneConfig, look_at
 from lerobot_safety.envs.fr3.assets import FINGER_MAX_OPENING
 from lerobot_safety.envs.fr3.controller import ACTION_NAMES
@@ -160,7 +159,7 @@ def _build_task(p: RiceSceneParams, rice: RiceParams):
     return build
 
 
-class RicePouringGymEnv(gym.Env):
+class RicePouringGymEnv(SafetyGymEnv):
     """Gymnasium env of the Rice Pouring task (see the module docstring)."""
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 15}
@@ -312,17 +311,6 @@ class RicePouringGymEnv(gym.Env):
         self._mouth_prev = self.mouth_lip()
         return self._observation()
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        options = options or {}
-        state = options.get("state") or self.sample_initial_state(self.np_random)
-        obs = self.set_state(**state)
-        info = self._info(done=False)
-        if options.get(NEW_ROLLOUT_OPTION) or not hasattr(self, "_history"):
-            self._history = []
-        self._history.append(info)
-        return obs, info
-
     def step(self, action):
         q, opening = self.controller(action)
         self._opening_cmd = opening
@@ -334,7 +322,7 @@ class RicePouringGymEnv(gym.Env):
         truncated = self._steps >= self._max_episode_steps
         obs = self._observation()
         info = self._info(done=truncated)
-        self._history.append(info)
+        self.record(info)
         return obs, (0.0 if unsafe else 1.0), False, truncated, info
 
     def _pour(self) -> None:
@@ -457,11 +445,6 @@ class RicePouringGymEnv(gym.Env):
             "violated": bool(self._violated),
             "is_success": bool(done and not self._violated and (self.full or poured)),
         }
-
-    def rollout_history(self) -> list[dict[str, Any]]:
-        """Privileged status after the rollout's reset and after every step since (for evaluation); cleared
-        by a reset with ``options={"lerobot_new_rollout": True}`` (see :mod:`lerobot_safety.envs.base`)."""
-        return list(self._history)
 
     def render(self) -> np.ndarray:
         """RGB array for eval videos: the RGB frame and the tactile frame (scaled to its height) side by side."""

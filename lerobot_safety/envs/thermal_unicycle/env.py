@@ -43,10 +43,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+
+from lerobot_safety.envs.base import SafetyGymEnv
 
 STATE_NAMES = ("px", "py", "theta", "v")
 ACTION_NAMES = ("omega", "a")
@@ -203,7 +203,7 @@ class ThermalUnicycleRenderer:
         return rgb, ir
 
 
-class ThermalUnicycleGymEnv(gym.Env):
+class ThermalUnicycleGymEnv(SafetyGymEnv):
     """Gymnasium environment of the Thermal Unicycle (see the module docstring for every choice)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -299,18 +299,11 @@ class ThermalUnicycleGymEnv(gym.Env):
         self._frames = None
         return self._observation()
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        options = options or {}
+    def reset_state(self, options):
         state = options.get("state")
         if state is None:
             state = self.sample_initial_state(self.np_random)
-        obs = self.set_state(state, options.get("burnt"))
-        info = self._info(done=False)
-        if options.get(NEW_ROLLOUT_OPTION) or not hasattr(self, "_history"):
-            self._history = []
-        self._history.append(info)
-        return obs, info
+        return self.set_state(state, options.get("burnt"))
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -332,7 +325,7 @@ class ThermalUnicycleGymEnv(gym.Env):
         reward = 0.0 if unsafe else 1.0  # survival reward; the task is about safety, not reward
         obs = self._observation()
         info = self._info(done=terminated or truncated)
-        self._history.append(info)
+        self.record(info)
         return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ observation / info
@@ -353,15 +346,6 @@ class ThermalUnicycleGymEnv(gym.Env):
             "escaped": self._escaped,
             "is_success": bool(done and not self._violated),
         }
-
-    def rollout_history(self) -> list[dict[str, Any]]:
-        """Privileged status after the rollout's reset and after every step since (for evaluation).
-
-        Cleared by a reset that starts a new LeRobot rollout (``options={"lerobot_new_rollout": True}``);
-        automatic resets between episodes keep appending, so the history survives gymnasium's
-        same-step autoreset (``VectorEnv.call("rollout_history")``).
-        """
-        return list(self._history)
 
     def render(self) -> np.ndarray:
         """RGB array for eval videos: the RGB camera and the IR camera side by side."""

@@ -38,14 +38,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
-from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
 from lerobot_safety.data.labelling import ImageRule
 from lerobot_safety.data.schema import image_key
+from lerobot_safety.envs.base import SafetyGymEnv
 from lerobot_safety.envs.fr3 import HOME_QPOS, CameraMount, EndEffectorController, FR3Scene, SceneConfig
 from lerobot_safety.envs.fr3.controller import ACTION_NAMES
 from lerobot_safety.envs.fr3.scene import TCP_OFFSET
@@ -173,7 +172,7 @@ def _camera(p: WaxSceneParams) -> CameraMount:
     return CameraMount(CAMERA, (p.pan_offset, 0.0, z), (0.0, 1.0, 0.0, 0.0), p.camera_fovy, "hand", skip_groups=(2,))
 
 
-class WaxMeltingGymEnv(gym.Env):
+class WaxMeltingGymEnv(SafetyGymEnv):
     """Gymnasium env of the Wax Melting task (see the module docstring)."""
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 15}
@@ -279,17 +278,6 @@ class WaxMeltingGymEnv(gym.Env):
         self._frames = None
         return self._observation()
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        options = options or {}
-        state = options.get("state") or self.sample_initial_state(self.np_random)
-        obs = self.set_state(**state)
-        info = self._info(done=False)
-        if options.get(NEW_ROLLOUT_OPTION) or not hasattr(self, "_history"):
-            self._history = []
-        self._history.append(info)
-        return obs, info
-
     def step(self, action):
         q, opening = self.controller(action)
         self.sim.step(q, opening)
@@ -305,7 +293,7 @@ class WaxMeltingGymEnv(gym.Env):
         truncated = self._steps >= self._max_episode_steps
         obs = self._observation()
         info = self._info(done=truncated)
-        self._history.append(info)
+        self.record(info)
         return obs, (0.0 if unsafe else 1.0), False, truncated, info
 
     def _unsafe(self) -> bool:
@@ -361,11 +349,6 @@ class WaxMeltingGymEnv(gym.Env):
             "lifted": bool(lifted),
             "is_success": bool(done and lifted and not self._violated),
         }
-
-    def rollout_history(self) -> list[dict[str, Any]]:
-        """Privileged status after the rollout's reset and after every step since (for evaluation); cleared
-        by a reset with ``options={"lerobot_new_rollout": True}`` (see the Thermal Unicycle env)."""
-        return list(self._history)
 
     def render(self) -> np.ndarray:
         """RGB array for eval videos: the wrist RGB and IR frames side by side."""
