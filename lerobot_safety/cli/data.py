@@ -15,7 +15,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
             env=args.env, episodes=args.episodes, root=args.root, seed=args.seed, repo_id=args.repo_id,
             image_size=args.image_size, max_steps=args.max_steps, policy=args.policy,
             options=parse_options(args.option or []),
-            overwrite=args.overwrite, resume=args.resume, use_videos=args.video,
+            overwrite=args.overwrite, resume=args.resume, use_videos=args.video, workers=args.workers,
         )
     except KeyboardInterrupt:
         print(f"interrupted: {args.root} holds the episodes completed so far", file=sys.stderr)
@@ -77,6 +77,9 @@ def add_parsers(sub) -> None:
     group.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
     group.add_argument("--resume", action="store_true", help="append episodes until --episodes are recorded")
     rec.add_argument("--video", action="store_true", help="store images as videos (default: lossless PNG frames)")
+    rec.add_argument("--workers", type=int, default=0,
+                     help="processes simulating episodes in parallel (same data whatever the number; 1: this "
+                          "process only; default 0: one per CPU core)")
     rec.set_defaults(func=_cmd_record)
 
     summ = sub.add_parser("summary", help="print a safety dataset's summary")

@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
-from collections.abc import Callable
+import multiprocessing
+import multiprocessing.connection
+import os
+import pickle
+import signal
+import sys
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -61,6 +70,7 @@ def record_dataset(
     use_videos: bool = False,
     progress: bool = True,
     after_episode: Callable[[int], None] | None = None,
+    workers: int | None = 1,
 ) -> Path:
     """Record ``episodes`` episodes of a registered env (with ``resume``: until the dataset holds that many).
 
@@ -70,6 +80,10 @@ def record_dataset(
     park on the hot plate). Episodes start from the env's data-collection distribution and last at most
     ``max_steps`` frames (default :attr:`EnvSpec.default_max_steps`) or until the env ends them.
     ``after_episode(i)`` is called after episode ``i`` is saved (used by tests to simulate an interruption).
+
+    ``workers > 1`` simulates episodes in that many ``spawn``-ed processes (each builds the env once) while this
+    process writes them strictly in episode order, so the dataset is the same whatever the worker count;
+    ``None`` or ``0``: :func:`default_workers`. ``1`` records in this process.
     """
     spec = get_env(env)
     policy = policy or spec.default_demonstrator
@@ -80,6 +94,8 @@ def record_dataset(
         raise ValueError(f"unknown policy {policy!r} for env {env!r}; choose one of {sorted(spec.demonstrators)}")
     if episodes < 1 or max_steps < 1:
         raise ValueError("episodes and max_steps must be >= 1")
+    if workers is not None and workers < 0:
+        raise ValueError(f"workers must be >= 0 (0: one per CPU core), got {workers}")
     if progress:  # one bar for the recording, not one per saved episode from `datasets`
         import datasets
 
@@ -90,7 +106,14 @@ def record_dataset(
                 "options": options, "use_videos": use_videos}
     if resume and (root / "meta" / "info.json").is_file():  # (anything else: the writer says what is wrong)
         check_resume_settings(root, settings)
-    gym_env = spec.make_env(image_size, max_steps)
+    workers = default_workers() if not workers else workers
+    spec_for_workers = _spec_for_workers(spec) if workers > 1 else None
+    if workers > 1 and spec_for_workers is None:
+        logger.warning("env %r cannot be sent to worker processes (its spec does not pickle and no module defines it "
+                       "at import): recording in this process", env)
+        workers = 1
+    # in this process: the env is built before anything is written (a bad env leaves no dataset behind)
+    gym_env = spec.make_env(image_size, max_steps) if workers == 1 else None
     if resume:
         writer = SafetyDatasetWriter.resume(root, repo_id)
         if writer.image_shapes.get(spec.modalities[0], (None,))[0] != image_size:
@@ -112,30 +135,155 @@ def record_dataset(
         durability.write_json_atomically(root / RECORDING_FILE, {**settings, "episodes": episodes, "complete": False})
     with writer:
         start = writer.num_episodes
-        bar = tqdm(range(start, episodes), desc=f"recording {env}", unit="ep", disable=not progress,
-                   initial=start, total=episodes)
-        for ep in bar:
-            ep_seed = episode_seed(seed, ep)
-            controller = spec.demonstrator(policy, ep_seed + 1, **options)
-            obs, info = gym_env.reset(seed=ep_seed)
-            done = False
-            while not done:
-                action = np.asarray(controller(obs, info), dtype=np.float32)
-                writer.add_frame(
-                    images={m: obs["pixels"][m] for m in spec.modalities},
-                    state=obs["agent_pos"],
-                    action=action,
-                    failure=info["unsafe"],
-                    environment_state=[info[k] for k in spec.env_state_names],
-                    task=gym_env.task,
-                )
-                obs, _, terminated, truncated, info = gym_env.step(action)
-                done = terminated or truncated
-            writer.save_episode()
-            if after_episode is not None:
-                after_episode(ep)
+        bar = tqdm(total=episodes, initial=start, desc=f"recording {env}", unit="ep", disable=not progress)
+        todo = range(start, episodes)
+        if gym_env is not None or not todo:
+            recorded = (simulate_episode(spec, gym_env, policy, options, seed, ep) for ep in todo)
+            _write_episodes(writer, recorded, start, bar, after_episode)
+        else:
+            with _EpisodePool(spec_for_workers, min(workers, len(todo)), image_size, max_steps, policy,
+                              options) as pool:
+                _write_episodes(writer, pool.episodes(seed, todo), start, bar, after_episode)
+        bar.close()
     durability.write_json_atomically(root / RECORDING_FILE, {**settings, "episodes": episodes, "complete": True})
     return root
+
+
+def default_workers() -> int:
+    """Worker processes of a recording by default: the CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # (not on Linux)
+        return max(1, os.cpu_count() or 1)
+
+
+def simulate_episode(spec, gym_env, policy: str, options: dict, seed: int, episode_index: int) -> dict:
+    """One whole episode of ``gym_env`` driven by the env's demonstrator: the frames, ready for the writer."""
+    ep_seed = episode_seed(seed, episode_index)
+    controller = spec.demonstrator(policy, ep_seed + 1, **options)
+    obs, info = gym_env.reset(seed=ep_seed)
+    frames, done = [], False
+    while not done:
+        action = np.asarray(controller(obs, info), dtype=np.float32)
+        frames.append({
+            "images": {m: np.array(obs["pixels"][m]) for m in spec.modalities},
+            "state": np.array(obs["agent_pos"]),
+            "action": action.copy(),  # (the env may change the array it is given)
+            "failure": info["unsafe"],
+            "environment_state": [info[k] for k in spec.env_state_names],
+            "task": gym_env.task,
+        })
+        obs, _, terminated, truncated, info = gym_env.step(action)
+        done = terminated or truncated
+    return {"index": episode_index, "frames": frames}
+
+
+def _write_episodes(writer: SafetyDatasetWriter, recorded: Iterable[dict], start: int, bar,
+                    after_episode: Callable[[int], None] | None) -> None:
+    for expected, episode in enumerate(recorded, start):
+        if episode["index"] != expected:  # (cannot happen: the pool yields in order; the data would be wrong)
+            raise RuntimeError(f"episode {episode['index']} arrived where episode {expected} belongs")
+        for frame in episode["frames"]:
+            writer.add_frame(**frame)
+        writer.save_episode()
+        bar.update(1)
+        if after_episode is not None:
+            after_episode(expected)
+
+
+# --- worker processes -------------------------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def _watch_parent() -> None:
+    """End this worker when the recording process is gone (also after SIGKILL, which leaves it no say)."""
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)
+
+
+def _spec_for_workers(spec) -> bytes | tuple[str, str] | None:
+    """How worker processes get ``spec``: pickled, else by name from the module that registers it at import."""
+    try:  # (a spec registered at run time with module-level callables)
+        return pickle.dumps(spec)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        pass
+    module = sys.modules.get(getattr(spec.make_env, "__module__", None) or "")
+    if module is not None and module.__name__ != "__main__" and any(v is spec for v in vars(module).values()):
+        return module.__name__, spec.name  # (the built-in envs: ``ENV_SPEC = register_env(...)``)
+    return None
+
+
+def _init_worker(spec_for_workers, image_size: int, max_steps: int, policy: str, options: dict) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent decides
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread per worker (before any GL context)
+    threading.Thread(target=_watch_parent, daemon=True, name="watch-parent").start()
+    try:  # never raise here: a pool replaces a worker whose initializer fails, forever
+        if isinstance(spec_for_workers, bytes):
+            spec = pickle.loads(spec_for_workers)
+        else:
+            importlib.import_module(spec_for_workers[0])
+            spec = get_env(spec_for_workers[1])
+        _WORKER.update(spec=spec, env=spec.make_env(image_size, max_steps), policy=policy, options=options)
+    except Exception as e:  # noqa: BLE001  (raised with the first episode asked of this worker)
+        _WORKER["error"] = e
+
+
+def _worker_episode(seed: int, episode_index: int) -> dict:
+    w = _WORKER
+    try:
+        if "error" in w:
+            raise RuntimeError(f"the worker could not build the env: {type(w['error']).__name__}: {w['error']}")
+        return simulate_episode(w["spec"], w["env"], w["policy"], w["options"], seed, episode_index)
+    except Exception as e:  # the parent re-raises it (with this traceback attached by multiprocessing)
+        raise RuntimeError(f"recording episode {episode_index} failed in worker process {os.getpid()}: "
+                           f"{type(e).__name__}: {e}") from e
+
+
+class _EpisodePool:
+    """``spawn``-ed processes simulating episodes; :meth:`episodes` yields them in order, a few in flight."""
+
+    def __init__(self, spec_for_workers, workers: int, image_size: int, max_steps: int, policy: str, options: dict):
+        self.workers = workers
+        # spawn, not fork: MuJoCo's EGL contexts and torch's threads do not survive a fork
+        self.pool = multiprocessing.get_context("spawn").Pool(
+            workers, initializer=_init_worker, initargs=(spec_for_workers, image_size, max_steps, policy, options))
+        # a pool replaces a worker that dies (segfault, OOM kill) but loses its task: watch the first ones
+        self._processes = list(getattr(self.pool, "_pool", []))
+
+    def _result(self, pending, episode_index: int) -> dict:
+        while not pending.ready():
+            pending.wait(1.0)
+            dead = [p for p in self._processes if p.exitcode not in (None, 0)]
+            if dead and not pending.ready():
+                raise RuntimeError(f"a worker process died (exit code {dead[0].exitcode}) while episode "
+                                   f"{episode_index} was being recorded; the episodes before it are saved")
+        return pending.get()
+
+    def episodes(self, seed: int, indices: Iterable[int]) -> Iterator[dict]:
+        pending: deque = deque()
+        indices = iter(indices)
+        for ep in indices:  # bounded: at most two episodes per worker are held in memory
+            pending.append((ep, self.pool.apply_async(_worker_episode, (seed, ep))))
+            if len(pending) >= 2 * self.workers:
+                break
+        while pending:
+            episode = self._result(*reversed(pending.popleft()))
+            for ep in indices:
+                pending.append((ep, self.pool.apply_async(_worker_episode, (seed, ep))))
+                break
+            yield episode
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.pool.close()
+        else:  # an error or an interrupt: the episodes in flight are not wanted
+            self.pool.terminate()
+        self.pool.join()
 
 
 def summarize_dataset(root: str | Path, repo_id: str | None = None) -> dict:
@@ -181,8 +329,8 @@ def format_summary(summary: dict) -> str:
     lines = [
         f"dataset {summary['root']}: {summary['episodes']} episodes, {summary['frames']} frames @ {summary['fps']} fps",
         f"  mean episode length {summary['mean_episode_length']:.1f} frames",
-        f"  unsafe frames {100 * summary['unsafe_frame_fraction']:.1f}%, "
-        f"episodes with a failure {summary['episodes_with_failure']}/{summary['episodes']}",
+        (f"  unsafe frames {100 * summary['unsafe_frame_fraction']:.1f}%, "
+         f"episodes with a failure {summary['episodes_with_failure']}/{summary['episodes']}"),
     ]
     for name, h in summary.get("environment_state", {}).items():
         lines.append(f"  {name} (privileged) min {h['min']:.3f} mean {h['mean']:.3f} max {h['max']:.3f}")
