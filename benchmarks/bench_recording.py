@@ -2,10 +2,11 @@
 
 Run on demand: ``MUJOCO_GL=egl .venv/bin/python benchmarks/bench_recording.py [--episodes 200] [--steps 150]
 [--size 64] [--workers 1 2] [--envs wax_melting rice_pouring]``. Records each env (its default demonstrator)
-into a temporary folder once per worker count, with the same seed, and reports episodes/s, the total time,
-the time ``--extrapolate-to`` episodes would take at that rate (when fewer were measured), whether the datasets of
-all worker counts hold the same frames, and the 1-minute load average before and after: a loaded machine
-slows every figure.
+into a temporary folder once per worker count, with the same seed, and reports the total time, the time to the
+first written episode (start-up: building the env, and with workers spawning them), the steady episodes/s after
+it, the time ``--extrapolate-to`` episodes would take (start-up + steady rate), whether the datasets of all worker
+counts hold the same frames, and the 1-minute load average before and after: a loaded machine slows every
+figure.
 """
 
 from __future__ import annotations
@@ -51,16 +52,20 @@ def main() -> None:
             digests = {}
             for workers in args.workers:
                 load_before = os.getloadavg()[0]
+                written: list[float] = []
                 t = time.perf_counter()
                 root = record_dataset(env=env, episodes=args.episodes, root=Path(tmp) / f"{env}_{workers}",
                                       seed=args.seed, image_size=args.size, max_steps=args.steps, workers=workers,
-                                      progress=False)
+                                      progress=False, after_episode=lambda _ep, w=written: w.append(time.perf_counter()))
                 wall = time.perf_counter() - t
                 digests[workers] = _digest(root)
+                startup = written[0] - t
+                rate = (len(written) - 1) / (written[-1] - written[0]) if len(written) > 1 else 1 / startup
                 row = {"env": env, "workers": workers, "episodes": args.episodes, "steps": args.steps,
-                       "size": args.size, "wall_s": round(wall, 1), "episodes_per_s": round(args.episodes / wall, 3),
-                       f"extrapolated_{args.extrapolate_to}_episodes_s": round(wall * args.extrapolate_to
-                                                                              / args.episodes, 1),
+                       "size": args.size, "wall_s": round(wall, 1), "first_episode_s": round(startup, 1),
+                       "steady_episodes_per_s": round(rate, 3),
+                       f"extrapolated_{args.extrapolate_to}_episodes_s": round(
+                           startup + (args.extrapolate_to - 1) / rate, 1),
                        "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2)}
                 results.append(row)
                 print(json.dumps(row), flush=True)
