@@ -26,7 +26,7 @@ pytestmark = pytest.mark.slow
 from lerobot_safety.reproduce.studies.thermal_unicycle.study import CONFIGS  # noqa: E402
 
 STEPS = 300
-HELDOUT_EPISODES, HELDOUT_SEED, PROBE_SEEDS = 120, 101, range(10)
+HELDOUT_EPISODES, HELDOUT_SEED, PROBE_SEEDS = 120, 101, range(2)  # the cross-fitted probe scores every episode
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +82,7 @@ def test_rgb_encoder_knows_far_less_about_heat_than_the_ir_encoder(world_models,
     mi_mm = _row(res_mm, "rgb+ir")["mi_normalized_median"]
     print(f"\nI/H(Y) median over {len(seeds)} probe splits: RGB model rgb {mi_rgb:.3f}; "
           f"MM model ir {mi_ir:.3f}, rgb+ir {mi_mm:.3f}")
-    # measured with these settings: RGB -0.10, IR 0.42, RGB+IR 0.40 (the 400-episode, 600-step study: 0.31 / 0.42 /
-    # 0.49, README); the bound is a held-out estimate and goes negative for a confidently wrong probe
+    # the cross-fitted bound is clipped at the label prior (0); see the README for the measured values
     assert mi_ir > 0.3, "the MM model's IR encoder should carry much of the safety information"
     assert mi_rgb < 0.5 * mi_ir and mi_ir - mi_rgb > 0.3, (mi_rgb, mi_ir)
     assert mi_mm > mi_rgb + 0.3

@@ -431,6 +431,11 @@ def test_stock_lerobot_train_phases_then_shield_and_diagnostics(pour_dataset, tm
     from safetensors.torch import save_file
 
     save_file({k: v for k, v in last.items() if not k.startswith("model.classifier")}, str(broken / "model.safetensors"))
+    with pytest.raises(Exception, match="sha256"):  # the weights manifest catches the edit first...
+        load_world_model(broken)
+    from lerobot_safety.checkpoints import write_weights_manifest
+
+    write_weights_manifest(broken)  # ...and with a matching manifest, the strict key check names what is missing
     with pytest.raises(Exception, match="missing"):
         load_world_model(broken)
     obs_res = diagnose_observability(pour_dataset, tmp_path / "obs", wm, episodes=range(EPISODES), seeds=range(4),
