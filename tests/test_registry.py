@@ -23,9 +23,11 @@ from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 from lerobot_safety.cli import main
 from lerobot_safety.envs.base import EnvSpec, EpisodeRate, SafetySpec
 from lerobot_safety.registry import ENVS, STUDIES, get_env, register_env, register_study
-from lerobot_safety.reproduce.base import ReportSection, StudySpec
+from lerobot_safety.reproduce.base import PipelineStudy, ReportSection, StudySpec
+from lerobot_safety.reproduce.stages import Stage
 
 TOY, TOY_STUDY, TOY_GYM_ID = "toy_heat", "toy_heat_study", "lerobot_safety_tests/ToyHeat-v0"
+TOY_STUDY_B = "toy_heat_study_b"
 THRESHOLD, LENGTH, SIZE = 0.45, 8, 8
 
 
@@ -104,28 +106,34 @@ def _stay(seed: int, **options):
     return lambda obs, info: np.zeros(2, np.float32)
 
 
-class ToyStudy:
-    """One stage that records the toy env and a report with one section."""
+@dataclass
+class ToyProfile:
+    name: str
+    episodes: int = 2
 
-    def __init__(self, out, profile="tiny", seed=0, device=None, jobs=None):
-        from lerobot_safety.reproduce.stages import Pipeline
 
-        self.pipeline, self.seed = Pipeline(out), seed
+class ToyStudy(PipelineStudy):
+    """One stage that records the toy env; the base class adds the report with the declared section."""
 
-    def run(self) -> Path:
+    study = TOY_STUDY
+    profiles = {"tiny": ToyProfile("tiny")}
+
+    def stages(self) -> list[Stage]:
         from lerobot_safety.data.recording import record_dataset, summarize_dataset
-        from lerobot_safety.reproduce.report import write_report
 
         def stage(tmp: Path):
-            root = record_dataset(env=TOY, episodes=2, root=tmp / "dataset", seed=self.seed, progress=False)
+            root = record_dataset(env=TOY, episodes=self.profile.episodes, root=tmp / "dataset", seed=self.seed,
+                                  progress=False)
             s = summarize_dataset(root)
             (tmp / "summary.md").write_text(f"{s['episodes']} episodes, {s['unsafe_frame_fraction']:.3f} unsafe\n")
             return "recorded", {}
 
-        pl = self.pipeline
-        pl.run("data", stage, {"seed": self.seed})
-        write_report(pl.out, pl.out, {"data": pl.results["data"].wall_s}, "tiny", STUDIES.get(TOY_STUDY))
-        return pl.out / "report.md"
+        return [Stage("data", stage, self._params())]
+
+
+class OtherToyStudy(ToyStudy):
+    study = TOY_STUDY_B
+    profiles = {"tiny": ToyProfile("tiny", episodes=3)}
 
 
 @pytest.fixture()
@@ -138,10 +146,13 @@ def toy_registered():
         demonstrators={"stay": _stay}, default_demonstrator="stay",
         episode_rates=(EpisodeRate("cooling", "cooled", "cooling rate"),), default_image_size=SIZE,
     ), replace=True)
-    register_study(StudySpec(name=TOY_STUDY, env=TOY, title="Toy heat", description="a test study",
-                             profiles=("tiny",), build=ToyStudy,
-                             sections=(ReportSection("The data", "data/summary.md", "two episodes"),)), replace=True)
+    for name, build in ((TOY_STUDY, ToyStudy), (TOY_STUDY_B, OtherToyStudy)):
+        register_study(StudySpec(name=name, env=TOY, title=f"Toy heat {name}", description="a test study",
+                                 profiles=("tiny",), build=build,
+                                 sections=(ReportSection("The data", "data/summary.md", "two episodes"),)),
+                       replace=True)
     yield
+    STUDIES.unregister(TOY_STUDY_B)
     ENVS.unregister(TOY)
     STUDIES.unregister(TOY_STUDY)
 
@@ -154,7 +165,7 @@ def test_record_reproduce_and_eval_accept_a_registered_env_and_study(toy_registe
     # reproduce: the study is a CLI choice and its report has the section it declares
     assert main(["reproduce", TOY_STUDY, "--profile", "tiny", "--out", str(tmp_path / "study")]) == 0
     report = (tmp_path / "study" / "report.md").read_text()
-    assert report.startswith("# Toy heat study (profile `tiny`)") and "## The data" in report
+    assert report.startswith(f"# Toy heat {TOY_STUDY} study (profile `tiny`)") and "## The data" in report
     assert "2 episodes, 0.375 unsafe" in report
     assert main(["reproduce", TOY_STUDY, "--profile", "cpu", "--out", str(tmp_path / "s2")]) == 2  # not a profile
     # eval: a scripted "stay" nominal never reacts -> every episode violates; the env's own rate is reported
@@ -182,3 +193,22 @@ def test_record_reproduce_and_eval_accept_a_registered_env_and_study(toy_registe
         "successes": 0, "n": 3, "rate": 0.0, "low": 0.0, "high": rep["rates"]["cooling"]["high"]}
     assert all(e["max_heat"] == pytest.approx(0.8) for e in rep["episode_records"])
     assert "cooling rate" in (out / "report.md").read_text() and (out / "trajectories.png").is_file()
+
+
+def test_reproduce_all_runs_several_studies_on_one_graph_with_an_index(toy_registered, tmp_path):
+    from lerobot_safety.reproduce.suite import reproduce_all
+
+    index = reproduce_all(tmp_path, profile="tiny", studies=[TOY_STUDY, TOY_STUDY_B], progress=False)
+    text = index.read_text()
+    for name, episodes in ((TOY_STUDY, 2), (TOY_STUDY_B, 3)):
+        report = tmp_path / name / "report.md"
+        assert f"[{name}/report.md]({name}/report.md)" in text and report.is_file()
+        assert f"{episodes} episodes" in report.read_text()  # each study ran its own profile
+        assert f"| {name} | data |" in text
+    numbers = json.loads((tmp_path / "index.json").read_text())
+    assert set(numbers["studies"]) == {TOY_STUDY, TOY_STUDY_B} and numbers["elapsed_wall_time_s"] > 0
+    # each study folder is the same as `reproduce <study>` writes: that command resumes it
+    assert main(["reproduce", TOY_STUDY, "--profile", "tiny", "--out", str(tmp_path / TOY_STUDY)]) == 0
+    assert (tmp_path / TOY_STUDY / "data" / "manifest.json").is_file()
+    with pytest.raises(ValueError, match="profile 'cpu' is not defined"):
+        reproduce_all(tmp_path / "x", profile="cpu", studies=[TOY_STUDY])

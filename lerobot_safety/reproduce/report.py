@@ -20,7 +20,7 @@ def _rebase_images(markdown: str, md_dir: str) -> str:
 
 
 def _demote_headings(markdown: str) -> str:
-    return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + 2) + " ", markdown, flags=re.M)
+    return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + 2) + " ", markdown, flags=re.MULTILINE)
 
 
 def _collect_json(study: Path, result_files: Mapping[str, str]) -> dict[str, Any]:
@@ -59,8 +59,8 @@ def write_report(study: Path, out: Path, timings: dict[str, float], profile: str
     md += [f"| {name} | {seconds:.0f} s |" for name, seconds in timings.items()]
     md += [f"| **sum of stages** | **{total:.0f} s ({total / 60:.1f} min)** |"]
     if elapsed_s is not None:
-        md += [f"| **elapsed** (trainings ran side by side; skipped stages cost nothing) | **{elapsed_s:.0f} s "
-               f"({elapsed_s / 60:.1f} min)** |"]
+        md += [(f"| **elapsed** (trainings ran side by side; skipped stages cost nothing) | **{elapsed_s:.0f} s "
+               f"({elapsed_s / 60:.1f} min)** |")]
     md += [""]
     (out / "report.md").write_text("\n".join(md))
     (out / "report.json").write_text(json.dumps(

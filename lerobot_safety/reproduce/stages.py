@@ -78,34 +78,7 @@ class Pipeline:
 
         On a failure no new stage starts; running ones finish, then the first error is raised.
         """
-        names = [s.name for s in stages]
-        unknown = {i for s in stages for i in s.inputs} - set(names) - set(self.results)
-        if unknown or len(set(names)) != len(names):
-            raise ValueError(f"bad pipeline graph: unknown inputs {sorted(unknown)} or duplicate stage names")
-        pending = list(stages)
-        running: dict[Future, Stage] = {}
-        error: BaseException | None = None
-        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            while pending or running:
-                if error is None:
-                    for stage in [s for s in pending if all(i in self.results for i in s.inputs)]:
-                        if len(running) >= max(1, jobs):
-                            break
-                        if stage.local and any(r.local for r in running.values()):
-                            continue
-                        pending.remove(stage)
-                        running[pool.submit(self.run, stage.name, stage.fn, stage.params, stage.inputs)] = stage
-                if not running:
-                    if error is None and pending:
-                        raise RuntimeError(f"pipeline stuck: {[s.name for s in pending]} wait on stages that never ran")
-                    break
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in done:
-                    running.pop(future)
-                    if future.exception() is not None and error is None:
-                        error = future.exception()
-        if error is not None:
-            raise error
+        run_graph([(self, s) for s in stages], jobs=jobs)
         return self.results
 
     def _valid(self, folder: Path, key: str) -> dict | None:
@@ -164,6 +137,49 @@ class Pipeline:
         result = StageResult(name, final, False, wall, summary, {**data, "_key": files_digest})
         self.results[name] = result
         return result
+
+
+def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1) -> None:
+    """Run the stages of one or several pipelines as one graph (``lerobot-safety reproduce all``).
+
+    A stage's inputs name stages of its own pipeline. Stages whose inputs are done start as soon as a slot
+    is free, up to ``jobs`` at once; ``local`` stages (which compute in this process) never overlap each
+    other, whichever pipeline they belong to, so global RNG state and torch threads are theirs alone.
+    On a failure no new stage starts; running ones finish, then the first error is raised.
+    """
+    for pipeline in {id(p): p for p, _ in nodes}.values():
+        own = [s for p, s in nodes if p is pipeline]
+        names = [s.name for s in own]
+        unknown = {i for s in own for i in s.inputs} - set(names) - set(pipeline.results)
+        if unknown or len(set(names)) != len(names):
+            raise ValueError(f"bad pipeline graph in {pipeline.out}: unknown inputs {sorted(unknown)} or duplicate "
+                             "stage names")
+    pending = list(nodes)
+    running: dict[Future, tuple[Pipeline, Stage]] = {}
+    error: BaseException | None = None
+    slots = max(1, jobs)
+    with ThreadPoolExecutor(max_workers=slots) as pool:
+        while pending or running:
+            if error is None:
+                for node in [(p, s) for p, s in pending if all(i in p.results for i in s.inputs)]:
+                    if len(running) >= slots:
+                        break
+                    pipeline, stage = node
+                    if stage.local and any(s.local for _, s in running.values()):
+                        continue
+                    pending.remove(node)
+                    running[pool.submit(pipeline.run, stage.name, stage.fn, stage.params, stage.inputs)] = node
+            if not running:
+                if error is None and pending:
+                    raise RuntimeError(f"pipeline stuck: {[s.name for _, s in pending]} wait on stages that never ran")
+                break
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                running.pop(future)
+                if future.exception() is not None and error is None:
+                    error = future.exception()
+    if error is not None:
+        raise error
 
 
 class ForeignFolderError(FileExistsError):

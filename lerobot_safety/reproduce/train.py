@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -80,3 +81,27 @@ def lerobot_train(
     if not (model / "config.json").is_file():
         raise RuntimeError(f"lerobot-train finished but wrote no checkpoint at {model}; see {log_file}")
     return model, last_metrics
+
+
+def config_for_dataset(config: str | Path, dataset: Path, out: Path, policy: dict[str, Any] | None = None) -> Path:
+    """A copy of a ready ``lerobot-train`` config at ``out`` pointing at the local ``dataset``, with the raw
+    ``policy`` fields in ``policy`` replaced (draccus reads nested dicts)."""
+    raw = json.loads(Path(config).read_text())
+    raw.setdefault("dataset", {}).update({"repo_id": f"local/{dataset.name}", "root": str(dataset)})
+    raw["policy"].update(policy or {})
+    out.write_text(json.dumps(raw, indent=2))
+    return out
+
+
+def train_into(tmp: Path, config: str | Path, dataset: Path, steps: int, overrides: dict[str, Any], *,
+               desc: str, progress: bool = True, policy: dict[str, Any] | None = None) -> dict[str, float]:
+    """A pipeline stage's training: ``lerobot-train`` from ``config`` on ``dataset`` into ``tmp/model``.
+
+    The config copy is kept as ``tmp/train_config.json`` and the log as ``tmp/train.log``; optimiser state and
+    intermediate checkpoints are not kept. Returns the metrics of the last logged step.
+    """
+    cfg = config_for_dataset(config, dataset, tmp / "train_config.json", policy)
+    model, metrics = lerobot_train(cfg, tmp / "train", overrides, steps, desc=desc, progress=progress)
+    shutil.copytree(model, tmp / "model")
+    shutil.rmtree(tmp / "train")
+    return metrics

@@ -126,6 +126,46 @@ def test_run_all_overlaps_subprocess_stages_but_never_two_local_ones(tmp_path):
         Pipeline(tmp_path / "c", log=lambda m: None).run_all([Stage("z", boom, {}, ("nope",))])
 
 
+def test_run_graph_schedules_several_pipelines_together(tmp_path):
+    """Two studies' graphs on one schedule: inputs resolve inside each pipeline (both have a stage "data"),
+    trainings of different pipelines overlap, local stages never overlap across pipelines."""
+    import threading
+    import time
+
+    from lerobot_safety.reproduce.stages import Stage, run_graph
+
+    active, peak, lock = {"local": 0, "any": 0}, {"local": 0, "any": 0}, threading.Lock()
+    seen: list[tuple[str, str]] = []
+
+    def stage(name, local, inputs=()):
+        def run(tmp):
+            with lock:
+                seen.append((tmp.parent.name, name))
+                for k in ("any", "local") if local else ("any",):
+                    active[k] += 1
+                    peak[k] = max(peak[k], active[k])
+            time.sleep(0.2)
+            with lock:
+                for k in ("any", "local") if local else ("any",):
+                    active[k] -= 1
+            return name, {}
+
+        return Stage(name, run, {}, inputs, local)
+
+    a, b = Pipeline(tmp_path / "a", log=lambda m: None), Pipeline(tmp_path / "b", log=lambda m: None)
+    nodes = [(p, s) for p in (a, b) for s in (stage("data", True), stage("train", False, ("data",)),
+                                                stage("eval", True, ("train",)))]
+    run_graph(nodes, jobs=4)
+    assert set(a.results) == set(b.results) == {"data", "train", "eval"}
+    assert (tmp_path / "a" / "eval" / "manifest.json").is_file() and (tmp_path / "b" / "eval").is_dir()
+    for p in ("a", "b"):  # within a pipeline, the order of its own inputs holds
+        own = [n for folder, n in seen if folder == p]
+        assert own == ["data", "train", "eval"]
+    assert peak["local"] == 1 and peak["any"] == 2  # a training ran beside a local stage of the other study
+    with pytest.raises(ValueError, match="unknown inputs"):
+        run_graph([(Pipeline(tmp_path / "c", log=lambda m: None), stage("x", True, ("data",)))])
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")

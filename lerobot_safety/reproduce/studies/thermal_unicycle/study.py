@@ -21,16 +21,14 @@ Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stage
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import time
-from copy import deepcopy
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from lerobot_safety.reproduce.stages import Pipeline, Stage
-from lerobot_safety.reproduce.train import lerobot_train
+from lerobot_safety.reproduce.base import PipelineStudy
+from lerobot_safety.reproduce.stages import Stage
+from lerobot_safety.reproduce.train import train_into
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 VARIANTS = ("rgb", "mm", "rgb_mm")
@@ -105,46 +103,25 @@ def _image_features(size: int) -> dict[str, Any]:
             "observation.state": {"type": "STATE", "shape": [4]}}
 
 
-def _with_image_size(config: Path, size: int, out: Path, updates: dict[str, Any]) -> Path:
-    """A copy of a ready config with the run's image size and dataset (draccus reads nested dicts)."""
+def _policy_for_image_size(config: Path, size: int) -> dict[str, Any]:
+    """The policy fields of a shipped config that follow the run's image size."""
     import lerobot.policies  # noqa: F401  (registers LeRobot's policy types)
     from lerobot.configs import PreTrainedConfig
 
     import lerobot_safety.policies  # noqa: F401  (registers our policy types)
 
-    raw = _json(config)
-    raw["dataset"].update(updates)
-    if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(raw["policy"]["type"]))}:
-        raw["policy"]["image_size"] = size
-    if raw["policy"]["type"] == "diffusion":
-        raw["policy"]["input_features"] = _image_features(size)
-    out.write_text(json.dumps(raw, indent=2))
-    return out
+    policy_type = _json(config)["policy"]["type"]
+    updates: dict[str, Any] = {}
+    if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))}:
+        updates["image_size"] = size
+    if policy_type == "diffusion":
+        updates["input_features"] = _image_features(size)
+    return updates
 
 
-class ThermalUnicycleStudy:
-    def __init__(self, out: str | Path, profile: str = "cpu", seed: int = 0, device: str | None = None,
-                 progress: bool = True, jobs: int | None = None):
-        if profile not in PROFILES:
-            raise ValueError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
-        import torch
-
-        self.profile = deepcopy(PROFILES[profile])
-        self.seed = seed
-        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.progress = progress
-        # Trainings that may run at once: each takes half of a 2-core CPU (train.py's thread default);
-        # on a GPU they would only queue for it.
-        self.jobs = jobs or (min(2, os.cpu_count() or 1) if self.device == "cpu" else 1)
-        self.pipeline = Pipeline(out)
-        self.out = self.pipeline.out
-
-    # ------------------------------------------------------------------ helpers
-    def _params(self, **extra) -> dict[str, Any]:
-        return {"profile": self.profile.__dict__, "seed": self.seed, "device": self.device, **extra}
-
-    def path(self, stage: str, *parts: str) -> Path:
-        return self.out / stage / Path(*parts) if parts else self.out / stage
+class ThermalUnicycleStudy(PipelineStudy):
+    study = "thermal_unicycle"
+    profiles = PROFILES
 
     def _env_cfg(self, **kw):
         from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleEnv
@@ -157,13 +134,9 @@ class ThermalUnicycleStudy:
         return CONFIGS / f"{name}_{self.profile.wm_profile}.json"
 
     def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
-        cfg = _with_image_size(config, self.profile.image_size, tmp / "train_config.json",
-                               {"repo_id": f"local/{dataset.name}", "root": str(dataset)})
-        args = {"policy.device": self.device, "seed": self.seed, **overrides}
-        model, metrics = lerobot_train(cfg, tmp / "train", args, steps, desc=desc, progress=self.progress)
-        shutil.copytree(model, tmp / "model")
-        shutil.rmtree(tmp / "train")  # optimiser state and intermediate checkpoints are not kept
-        return metrics
+        return train_into(tmp, config, dataset, steps, {"policy.device": self.device, "seed": self.seed, **overrides},
+                          desc=desc, progress=self.progress,
+                          policy=_policy_for_image_size(config, self.profile.image_size))
 
     # ------------------------------------------------------------------ stages
     def stage_dataset(self, tmp: Path) -> tuple[str, dict]:
@@ -329,14 +302,6 @@ class ThermalUnicycleStudy:
                                                  indent=2, default=str))
         return summary, {}
 
-    def stage_report(self, tmp: Path) -> tuple[str, dict]:
-        from lerobot_safety.reproduce.report import write_report
-        from lerobot_safety.reproduce.studies.thermal_unicycle import STUDY_SPEC
-
-        timings = {name: r.wall_s for name, r in self.pipeline.results.items()}
-        write_report(self.out, tmp, timings, self.profile.name, STUDY_SPEC, elapsed_s=time.perf_counter() - self._start)
-        return "report.md and report.json written", {}
-
     # ------------------------------------------------------------------ run
     def stages(self) -> list[Stage]:
         """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
@@ -352,18 +317,3 @@ class ThermalUnicycleStudy:
                   Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
                   Stage("mps", self.stage_mps, self._params(), ("nominal", "wm_mm", "hj_mm"))]
         return graph
-
-    def run(self) -> Path:
-        start = self._start = time.perf_counter()
-        pl = self.pipeline
-        if self.jobs > 1:  # this process's evaluations share the machine with a training subprocess
-            import torch
-
-            torch.set_num_threads(max(1, (os.cpu_count() or 1) // self.jobs))
-        pl.run_all(self.stages(), jobs=self.jobs)
-        pl.run("report", self.stage_report, self._params(time=time.time()), inputs=tuple(pl.results))
-        report = self.out / "report.md"
-        shutil.copyfile(self.path("report", "report.md"), report)
-        shutil.copyfile(self.path("report", "report.json"), self.out / "report.json")
-        pl.log(f"study finished in {time.perf_counter() - start:.0f} s: {report}")
-        return report
