@@ -33,6 +33,33 @@ def parse_log_metrics(line: str) -> dict[str, float]:
     return {k: float(v) for k, v in _METRIC.findall(line) if k not in ("step", "smpl", "ep", "epch")}
 
 
+def _console_script(name: str) -> str:
+    exe = Path(sys.executable).parent / name
+    return str(exe) if exe.exists() else name
+
+
+def visible_gpus() -> int:
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def train_command(config_path: str | Path, output_dir: str | Path, overrides: dict[str, Any], steps: int,
+                  gpus: int | None = None) -> list[str]:
+    """The ``lerobot-train`` command line; on a CUDA run with several visible GPUs (``gpus``, default: what
+    torch sees) it goes through ``accelerate launch --multi_gpu`` (LeRobot's multi-GPU path, one process per
+    GPU; ``batch_size`` is then per GPU)."""
+    cmd = [_console_script("lerobot-train"), f"--config_path={config_path}", f"--output_dir={output_dir}",
+           cli_arg("steps", steps)]
+    cmd += [cli_arg(k, v) for k, v in overrides.items()]
+    if not str(overrides.get("policy.device", "")).startswith("cuda"):
+        return cmd
+    gpus = visible_gpus() if gpus is None else gpus
+    if gpus > 1:
+        cmd = [_console_script("accelerate"), "launch", "--multi_gpu", f"--num_processes={gpus}", *cmd]
+    return cmd
+
+
 def lerobot_train(
     config_path: str | Path,
     output_dir: str | Path,
@@ -49,10 +76,7 @@ def lerobot_train(
     output_dir = Path(output_dir)
     if output_dir.exists():
         shutil.rmtree(output_dir)  # lerobot-train refuses an existing output_dir unless resuming
-    exe = Path(sys.executable).parent / "lerobot-train"
-    cmd = [str(exe if exe.exists() else "lerobot-train"), f"--config_path={config_path}",
-           f"--output_dir={output_dir}", cli_arg("steps", steps)]
-    cmd += [cli_arg(k, v) for k, v in overrides.items()]
+    cmd = train_command(config_path, output_dir, overrides, steps)
     log_file = output_dir.parent / f"{output_dir.name}.log"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
     # Torch uses every core by default; with data-loader workers beside it that oversubscribes small
