@@ -60,13 +60,15 @@ class HJConfig(HJValueParams):
 
     Attributes:
         margin_lambda: ``lambda`` in ``r = tanh(lambda * l(z))`` (paper 0.1).
-        gamma: discount of the safety Bellman equation (paper 0.9999; use 0.95-0.99 on tiny systems).
+        gamma: discount of the safety Bellman equation *per imagined step*, i.e. per world-model step
+            (``frame_skip`` env steps; paper 0.9999; use 0.95-0.99 on tiny systems): the discount of a
+            per-env-step ``gamma_env`` is ``gamma = gamma_env ** frame_skip``.
         critic_hidden_dims, actor_hidden_dims: MLP widths (paper ``[512, 512, 512]``).
         critic_lr, actor_lr: AdamW learning rates (paper 1e-3 and 1e-4).
         weight_decay: AdamW weight decay (torch's default 1e-2).
         replay_capacity: ring buffer size in transitions (paper 40k).
         batch_size: transitions per update (paper 512).
-        horizon: imagined steps per rollout (paper at most 16).
+        horizon: imagined world-model steps per rollout (paper at most 16), ``horizon * frame_skip`` env steps.
         num_rollouts: parallel imagined rollouts per iteration (hundreds).
         updates_per_iteration: DDPG updates after each imagination batch.
         iterations: default number of iterations of :meth:`HJTrainer.train` (paper: 600k gradient

@@ -24,10 +24,22 @@ Modality names map to dataset keys with :func:`modality_key` (``"rgb" -> observa
 
 Frame skip: ``frame_skip = k`` env steps make one world-model step. The model's step from the observation at
 env step ``t`` to the one at ``t + k`` takes the single action ``a_t``, the *first* env action executed after
-``o_t`` (the training windows of the datasets sample frames and actions at the same offsets ``k * i``, so
-``a_{t+1} .. a_{t+k-1}`` are never seen: the "every other action" convention for ``k = 2``). Every
-conversion between env steps and world-model steps goes through :func:`is_wm_step`, :func:`wm_steps` and
-:func:`subsample_actions`.
+``o_t`` (the training windows of the datasets sample frames and actions at the same offsets ``k * i``,
+:func:`wm_frame_offsets`, so ``a_{t+1} .. a_{t+k-1}`` are never seen: the "every other action" convention
+for ``k = 2``). The action is *subsampled*, not aggregated (e.g. the mean of the ``k`` actions), because
+
+* it is the method's convention for the ViT world model (METHOD.md: "every other action -> 8-step WM
+  rollout"), so every world model of the project has the same action semantics;
+* it is causal at deployment: a shield decides at a world-model step with only ``a_t`` known (the nominal's
+  later actions of the block are not proposed yet), and that one action is exactly the model's input. With
+  a held action (the fallback, "stay", any zero-order-hold controller) subsampling and the mean coincide;
+* its cost is explicit: on data with i.i.d. per-step actions (the Thermal Unicycle's uniformly random
+  controls) the unseen ``k - 1`` actions act as process noise the model must average over.
+
+Every conversion between env steps and world-model steps goes through :func:`is_wm_step`, :func:`wm_steps`,
+:func:`wm_frame_offsets` and :func:`subsample_actions`. Quantities counted in steps of a world model
+(imagination horizons, histories, the HJ discount ``gamma`` per step) are in world-model steps; an env-step
+count is ``wm steps * frame_skip``.
 """
 
 from __future__ import annotations
@@ -38,8 +50,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["STATE_MODALITY", "LatentWorldModel", "failure_probability", "is_wm_step", "modality_key",
-           "subsample_actions", "wm_steps"]
+__all__ = ["STATE_MODALITY", "LatentWorldModel", "check_frame_skip", "failure_probability", "is_wm_step",
+           "modality_key", "subsample_actions", "wm_frame_offsets", "wm_steps"]
 
 STATE_MODALITY = "state"
 """Name of the proprioceptive vector modality (``observation.state``)."""
@@ -57,7 +69,8 @@ def failure_probability(margin: Tensor, temperature: float = 1.0) -> Tensor:
     return torch.sigmoid(-margin / temperature)
 
 
-def _check_frame_skip(frame_skip: int) -> int:
+def check_frame_skip(frame_skip: int) -> int:
+    """``frame_skip`` itself if it is an int >= 1, else ``ValueError``."""
     if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
         raise ValueError(f"frame_skip must be an int >= 1, got {frame_skip!r}")
     return frame_skip
@@ -66,15 +79,26 @@ def _check_frame_skip(frame_skip: int) -> int:
 def is_wm_step(env_steps_since: int, frame_skip: int) -> bool:
     """Whether an env step ``env_steps_since`` env steps after the last world-model step is a world-model step
     (``0``: the last one itself, e.g. the first step of an episode; then every ``frame_skip``-th)."""
-    return env_steps_since % _check_frame_skip(frame_skip) == 0
+    return env_steps_since % check_frame_skip(frame_skip) == 0
 
 
 def wm_steps(env_steps: int, frame_skip: int, phase: int = 0) -> int:
     """World-model steps among ``env_steps`` consecutive env actions whose first is ``phase`` env steps after a
     world-model step: ``len(subsample_actions(...))``, ``ceil(env_steps / frame_skip)`` for ``phase = 0``."""
-    k = _check_frame_skip(frame_skip)
+    k = check_frame_skip(frame_skip)
     first = (-phase) % k
     return max(0, -(-(env_steps - first) // k))
+
+
+def wm_frame_offsets(n: int, frame_skip: int, start: int = 0) -> list[int]:
+    """Env-frame offsets of ``n`` consecutive world-model steps from offset ``start``: ``start + k * i``.
+
+    The delta indices of a training window (``observation_delta_indices = action_delta_indices``) and the
+    frames a diagnostic window takes from an episode."""
+    k = check_frame_skip(frame_skip)
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    return [start + k * i for i in range(n)]
 
 
 def subsample_actions(actions: Tensor, frame_skip: int, horizon: int | None = None, phase: int = 0) -> Tensor:
@@ -84,7 +108,7 @@ def subsample_actions(actions: Tensor, frame_skip: int, horizon: int | None = No
     ``phase``: env steps from the last world-model step to ``actions[..., 0, :]`` (``0 <= phase < frame_skip``);
     the first selected index is ``(-phase) % frame_skip``, so ``phase = 0`` gives ``actions[..., ::frame_skip, :]``.
     """
-    k = _check_frame_skip(frame_skip)
+    k = check_frame_skip(frame_skip)
     if not 0 <= phase < k:
         raise ValueError(f"phase must lie in [0, frame_skip = {k}), got {phase}")
     out = actions[..., (-phase) % k :: k, :]

@@ -64,17 +64,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lerobot_safety.world_models.base import STATE_MODALITY, LatentWorldModel
+from lerobot_safety.world_models.base import STATE_MODALITY, LatentWorldModel, check_frame_skip
 
 __all__ = [
     "CNN_NORMS",
     "RSSM",
-    "RSSMWorldModel",
     "STATE_MODALITY",
     "LatentState",
     "RSSMConfig",
     "RSSMHyperParams",
     "RSSMLossOutput",
+    "RSSMWorldModel",
     "conv_norm",
     "diag_gaussian_kl",
     "hinge_margin_loss",
@@ -790,10 +790,15 @@ class RSSMWorldModel(LatentWorldModel):
     The latent is the feature ``f = concat(h, z)`` with ``z`` the posterior / prior *mean* (filtering and
     imagination are deterministic unless ``imagine(sample=True)``): it is a complete state for the prior
     step, whose only inputs are ``h`` and ``z``. The adapter holds no state and no parameters of its own.
+
+    ``frame_skip``: env steps per world-model step, the ``frame_skip`` of the ``safety_rssm`` config the
+    model was trained with (its windows took every ``frame_skip``-th frame); the pure-torch :class:`RSSM`
+    itself has no clock.
     """
 
-    def __init__(self, rssm: RSSM):
+    def __init__(self, rssm: RSSM, frame_skip: int = LatentWorldModel.frame_skip):
         self.rssm = rssm
+        self.frame_skip = check_frame_skip(frame_skip)
         cfg = rssm.config
         self.input_modalities = tuple(cfg.input_modalities)
         self.reconstruction_targets = tuple(cfg.reconstruction_targets)

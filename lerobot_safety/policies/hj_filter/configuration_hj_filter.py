@@ -7,8 +7,11 @@ model* given by path (``--policy.world_model_path=PATH``, a ``safety_rssm`` fold
         --policy.world_model_path=outputs/train/rssm_rgb_mm/checkpoints/last/pretrained_model \
         --dataset.root=outputs/datasets/thermal_unicycle_32
 
-Data: ``observation_delta_indices = action_delta_indices = range(segment_len)`` (default 5), so every
-sample of a ``lerobot-train`` batch is a uniformly sampled 5-step dataset segment; the policy filters each
+Data: ``observation_delta_indices = action_delta_indices = [0, k, ..., (segment_len - 1) k]`` with ``k`` the
+world model's ``frame_skip`` (read from its saved config; 1 for every frame), so every sample of a
+``lerobot-train`` batch is a uniformly sampled 5-step dataset segment *on the world model's clock*, filtered
+exactly like the model's own training windows. ``horizon`` counts imagined world-model steps and ``gamma``
+discounts one world-model step (``k`` env steps). The policy filters each
 segment with the frozen world model and imagines from its final posterior (see
 :mod:`lerobot_safety.policies.hj_filter.modeling_hj_filter`). The DDPG hyper-parameters mirror
 :class:`lerobot_safety.hj.HJConfig` (defaults: the paper profile of METHOD.md, "Safe control"); the
@@ -27,14 +30,30 @@ informational only and the dataset statistics ``lerobot-train`` passes are ignor
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
 from lerobot_safety.hj.config import HJConfig, HJValueParams
+from lerobot_safety.world_models.base import LatentWorldModel, check_frame_skip, wm_frame_offsets
 
 WORLD_MODEL_DIR = "world_model"
+
+
+def saved_frame_skip(world_model_path: str | Path) -> int:
+    """The ``frame_skip`` of a saved world-model folder (its ``config.json``; absent: the protocol's default 1).
+
+    ``lerobot-train`` builds the dataset before the policy, so the segments' delta indices need the world
+    model's clock before the world model is loaded; the policy checks it against the loaded model."""
+    path = Path(world_model_path) / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read the world model's config {path}: {err}") from err
+    return check_frame_skip(saved.get("frame_skip", LatentWorldModel.frame_skip))
 
 
 @PreTrainedConfig.register_subclass("hj_filter")
@@ -105,12 +124,18 @@ class HJFilterConfig(PreTrainedConfig, HJValueParams):
         )
 
     @property
+    def frame_skip(self) -> int:
+        """The world model's ``frame_skip`` (env steps per world-model step), from its saved config."""
+        self.validate_features()
+        return saved_frame_skip(self.world_model_path)
+
+    @property
     def observation_delta_indices(self) -> list[int]:
-        return list(range(self.segment_len))
+        return wm_frame_offsets(self.segment_len, self.frame_skip)
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.segment_len))
+        return wm_frame_offsets(self.segment_len, self.frame_skip)
 
     @property
     def reward_delta_indices(self) -> None:

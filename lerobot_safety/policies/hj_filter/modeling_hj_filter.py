@@ -37,8 +37,10 @@ through the world model's action normaliser, i.e. exactly the actions the world 
 Deployment
 ----------
 ``select_action`` is the **fallback (safety) policy** ``pi(z)``: it keeps the filtered latent across control
-steps (one ``RSSM.filter_step`` per call with the previously executed normalised action; no window is
-re-encoded) and forgets it in :meth:`reset`. Actions leave in normalised units and the postprocessor (the
+steps (one ``RSSM.filter_step`` per world-model step with the normalised action executed since the last one;
+no window is re-encoded) and forgets it in :meth:`reset`. With a world model of ``frame_skip = k`` it filters
+and acts every ``k``-th call and holds that action in between (so the action of each world-model step is
+the one the critic evaluated). Actions leave in normalised units and the postprocessor (the
 world model's) maps them to env units. Each call records :attr:`last_decision` =
 ``{intervened: [True]*B, reason: ["fallback policy"]*B, q_value: Q(z, pi(z))}``. It fails closed: a
 missing or non-finite observation, or an exception while filtering, yields the filter's safe default
@@ -79,7 +81,7 @@ from lerobot_safety.hj import (
     save_hj_networks,
 )
 from lerobot_safety.shields.nominal import IncompleteCheckpointError
-from lerobot_safety.world_models.base import modality_key
+from lerobot_safety.world_models.base import is_wm_step, modality_key
 from lerobot_safety.world_models.loading import load_world_model
 
 from .configuration_hj_filter import WORLD_MODEL_DIR, HJFilterConfig
@@ -107,6 +109,9 @@ class HJFilterPolicy(PreTrainedPolicy):
         loaded.policy.requires_grad_(False)
         self.world_model = loaded.policy.eval()  # a frozen submodule: its weights travel in model.safetensors
         self.wm = loaded.model  # the world-model protocol (every use of the world model goes through it)
+        if int(self.wm.frame_skip) != config.frame_skip:  # the segments were loaded on the saved config's clock
+            raise ValueError(f"the world model {config.world_model_path} has frame_skip={self.wm.frame_skip} but its "
+                             f"config.json says {config.frame_skip}")
         self.action_dim = int(loaded.action_feature.shape[0])
         self.latent_dim = int(self.wm.latent_dim)
         self._wm_normalizer = loaded.action_normalizer()
@@ -235,6 +240,9 @@ class HJFilterPolicy(PreTrainedPolicy):
         """Forget the filtered latent and the previous action (call at every env reset)."""
         self._latent: Tensor | None = None  # the filtered latent [B, D]
         self._prev_action: Tensor | None = None
+        self._held: Tensor | None = None  # the action of the last world-model step (held until the next)
+        self._held_q: list[float] = []
+        self._since_wm = 0  # calls since the last world-model step
         self.last_decision: dict[str, Any] | None = None
 
     def _check_observation(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -262,6 +270,11 @@ class HJFilterPolicy(PreTrainedPolicy):
             batch_size = next(iter(obs.values())).shape[0]
             if self._latent is not None and self._latent.shape[0] != batch_size:
                 self.reset()
+            if self._latent is not None and self._held is not None and not is_wm_step(self._since_wm, self.wm.frame_skip):
+                self._since_wm += 1  # between world-model steps: hold the action of the last one
+                self.last_decision = {"intervened": [True] * batch_size, "reason": [f"{reason} (held)"] * batch_size,
+                                      "q_value": list(self._held_q)}
+                return self._held.clone()
             prev = self._prev_action if self._latent is not None else None
             self._latent = self.wm.filter_step(self._latent, obs, prev)
             z = self._latent.to(device)
@@ -277,6 +290,8 @@ class HJFilterPolicy(PreTrainedPolicy):
             action = self.filter.safe_default.expand(batch_size, -1).clone()
             q_values = [float("nan")] * batch_size
         self._prev_action = action if self._latent is not None else None
+        self._held = action.clone() if self._latent is not None else None
+        self._held_q, self._since_wm = [float(v) for v in q_values], 1
         self.last_decision = {
             "intervened": [True] * batch_size,
             "reason": [reason] * batch_size,

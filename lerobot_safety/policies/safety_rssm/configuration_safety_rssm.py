@@ -17,9 +17,17 @@ A modality ``m`` is the dataset key ``observation.images.<m>``; the name ``state
 ``input_features`` to the configured inputs, and the reconstruction targets that are not inputs are kept
 in ``reconstruction_features``.
 
-Training data: ``lerobot-train`` loads, for every sampled frame, the window of ``seq_len`` consecutive
-frames (``observation_delta_indices = action_delta_indices = range(seq_len)``); frames past the end of the
-episode are padded and masked out of every loss via the ``*_is_pad`` flags.
+Training data: ``lerobot-train`` loads, for every sampled frame, a window of ``seq_len`` frames
+``frame_skip`` apart (``observation_delta_indices = action_delta_indices = [0, k, ..., (seq_len - 1) k]``,
+:func:`~lerobot_safety.world_models.base.wm_frame_offsets`). ``frame_skip = k`` is the world model's time
+step in env steps (15 Hz data with ``k = 5``: a 3 Hz model). The action of the step from frame ``t`` to
+``t + k`` is the env action *at the kept frame*, ``a_t`` (subsampled, not the mean of the ``k`` actions:
+see :mod:`lerobot_safety.world_models.base` for why; the shields and diagnostics use the same rule through
+:func:`~lerobot_safety.world_models.base.subsample_actions`). Kept frames past the end of the episode are
+padded and masked out of every loss via the ``*_is_pad`` flags, so a window never crosses into the next
+episode; a window starting within the last ``(seq_len - 1) k`` frames of an episode is partly padded (set
+``drop_n_last_frames`` to skip such starts). ``val_episodes`` are whole episodes, so strided windows of a
+validation episode stay in it.
 
 Validation inside the stock training loop: the episodes listed in ``val_episodes`` (resolved once from
 ``val_fraction`` and ``split_seed`` with :func:`lerobot_safety.data.splits.split_episodes` when the policy
@@ -36,7 +44,7 @@ from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES
 
 from lerobot_safety.policies.features import check_modality_feature
-from lerobot_safety.world_models.base import STATE_MODALITY, modality_key
+from lerobot_safety.world_models.base import STATE_MODALITY, check_frame_skip, modality_key, wm_frame_offsets
 from lerobot_safety.world_models.rssm import RSSMHyperParams
 
 IMAGE_NORMALIZATIONS = ("fixed", "dataset_stats")
@@ -61,7 +69,9 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
     """
 
     # ---- data
-    seq_len: int = 64
+    seq_len: int = 64  # world-model steps per training window
+    # env steps per world-model step (the model's clock; 1: every frame). See the module docstring.
+    frame_skip: int = 1
     input_modalities: list[str] = field(default_factory=lambda: ["rgb"])
     reconstruction_targets: list[str] = field(default_factory=lambda: ["rgb"])
     use_state: bool = False
@@ -102,6 +112,7 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
         self.cnn_multipliers = list(self.cnn_multipliers)
         if self.seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {self.seq_len}")
+        check_frame_skip(self.frame_skip)
         if STATE_MODALITY in self.input_modalities:
             raise ValueError(f"use `use_state=true` instead of listing {STATE_MODALITY!r} in input_modalities")
         if not self.input_modalities:
@@ -181,11 +192,11 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
     # ---- LeRobot hooks
     @property
     def observation_delta_indices(self) -> list[int]:
-        return list(range(self.seq_len))
+        return wm_frame_offsets(self.seq_len, self.frame_skip)
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.seq_len))
+        return wm_frame_offsets(self.seq_len, self.frame_skip)
 
     @property
     def reward_delta_indices(self) -> None:

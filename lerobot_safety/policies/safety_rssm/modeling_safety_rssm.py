@@ -83,7 +83,8 @@ class SafetyRSSMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
             self._check_dataset(config, dataset_meta)
         config.validate_features()
         self.model = RSSM(rssm_config_from_policy_config(config))
-        self.world_model = RSSMWorldModel(self.model)  # the world-model protocol view (no parameters of its own)
+        # the world-model protocol view (no parameters of its own), on the model's clock
+        self.world_model = RSSMWorldModel(self.model, frame_skip=config.frame_skip)
         if config.image_normalization == "dataset_stats":
             self._set_image_stats(dataset_stats)
         if config.val_episodes is None and config.val_fraction > 0 and dataset_meta is not None:
@@ -232,7 +233,9 @@ class SafetyRSSMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
         """Update and return the online posterior with one preprocessed observation ``[B, ...]``.
 
         ``prev_action`` is the (normalised) action applied since the previous call; ``None`` (or after
-        :meth:`reset`) starts a new episode. Uses the posterior mean (deterministic filtering).
+        :meth:`reset`) starts a new episode. Uses the posterior mean (deterministic filtering). With
+        ``config.frame_skip = k > 1`` call it every ``k``-th env step only, with the env action executed
+        right after the previous call (:mod:`lerobot_safety.world_models.base`).
         """
         obs = self.observations(batch, self.config.model_input_modalities)
         if self._latent is None:
