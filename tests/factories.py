@@ -64,3 +64,62 @@ def tiny_rssm_config(variant: str = "mm", image_size: int = 16):
         image_size=image_size, seq_len=4, cnn_depth=4, cnn_multipliers=[1, 2], mlp_layers=1, mlp_units=16,
         deter=16, stoch=4, hidden=16, margin_units=16, val_fraction=0.0,
     )
+
+
+def heat_world_model(frame_skip: int = 1, rate: float = 0.1, threshold: float = 0.8, image_size: int = 16):
+    """A throw-away linear latent world model (no RSSM code) whose margin crosses zero at a known step.
+
+    Latent ``z in R^1`` ("heat"), ``e(o)`` the mean IR brightness of a frame in ``[0, 1]``::
+
+        filter   z_0 = e(o_0),  z_t = 0.5 (z_{t-1} + a_{t-1}[0]) + 0.5 e(o_t)
+        imagine  z' = z + rate + a[0]          (one world-model step, ``frame_skip`` env steps)
+        margin   l(z) = threshold - z          (unsafe iff z > threshold)
+
+    So from ``z`` under zero actions the margin is negative first after ``floor((threshold - z) / rate) + 1``
+    imagined steps."""
+    from collections.abc import Mapping
+
+    from torch import Tensor
+
+    from lerobot_safety.world_models.base import LatentWorldModel
+
+    class _Heat(LatentWorldModel):
+        input_modalities = ("ir",)
+        reconstruction_targets = ()
+        action_dim = 2
+        latent_dim = 1
+
+        def __init__(self):
+            self.modality_shapes = {"ir": (3, image_size, image_size)}
+            self.frame_skip = frame_skip
+            self.rate, self.threshold = rate, threshold
+
+        def _embed(self, ir: Tensor) -> Tensor:
+            return ir.mean(dim=(-3, -2, -1))[..., None]
+
+        def filter(self, obs: Mapping[str, Tensor], actions: Tensor, is_first: Tensor | None = None) -> Tensor:
+            latent, out = None, []
+            for t in range(actions.shape[1]):
+                prev = None if t == 0 else actions[:, t - 1]
+                latent = self.filter_step(latent, {m: x[:, t] for m, x in obs.items()}, prev)
+                out.append(latent)
+            return torch.stack(out, 1)
+
+        def filter_step(self, latent, obs, prev_action):
+            e = self._embed(obs["ir"])
+            return e if latent is None else 0.5 * (latent + prev_action[:, :1]) + 0.5 * e
+
+        def imagine(self, latent: Tensor, actions: Tensor, sample: bool = False) -> Tensor:
+            out = []
+            for k in range(actions.shape[1]):
+                latent = latent + self.rate + actions[:, k, :1]
+                out.append(latent)
+            return torch.stack(out, 1)
+
+        def margin(self, latent: Tensor) -> Tensor:
+            return self.threshold - latent[..., 0]
+
+        def encode_modalities(self, obs):
+            return {m: self._embed(x) for m, x in obs.items()}
+
+    return _Heat()

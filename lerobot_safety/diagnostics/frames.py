@@ -14,6 +14,7 @@ from tqdm.auto import tqdm
 
 from lerobot_safety.data.schema import (
     ACTION_KEY,
+    ENV_STATE_KEY,
     FAILURE_KEY,
     STATE_KEY,
     check_safety_dataset_features,
@@ -41,6 +42,7 @@ class SafetyFrames:
         state: ``[N, S]`` float32 or ``None``.
         images: modality -> ``[N, H, W, 3]`` uint8.
         root: dataset folder.
+        env_state: ``[N, E]`` float32 privileged ``observation.environment_state`` (e.g. ``heat``), or ``None``.
     """
 
     episode_index: np.ndarray
@@ -50,6 +52,7 @@ class SafetyFrames:
     state: np.ndarray | None
     images: dict[str, np.ndarray]
     root: Path | None = None
+    env_state: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.episode_index.shape[0])
@@ -113,6 +116,7 @@ def load_safety_frames(
     sub = hf.select(rows.tolist())
     vec_keys = [FAILURE_KEY, ACTION_KEY, "episode_index", "frame_index"]
     vec_keys += [STATE_KEY] if STATE_KEY in features else []
+    vec_keys += [ENV_STATE_KEY] if ENV_STATE_KEY in features else []
     vec = sub.with_format("numpy", columns=vec_keys)[:]
     images: dict[str, np.ndarray] = {}
     for m in mods:
@@ -137,6 +141,8 @@ def load_safety_frames(
         state=np.asarray(vec[STATE_KEY], dtype=np.float32).reshape(len(rows), -1) if STATE_KEY in vec else None,
         images=images,
         root=Path(ds.root),
+        env_state=(np.asarray(vec[ENV_STATE_KEY], dtype=np.float32).reshape(len(rows), -1)
+                   if ENV_STATE_KEY in vec else None),
     )
 
 
@@ -178,7 +184,7 @@ def resolve_episodes(
                 "a world model stores no held-out (validation) episodes: pass the trajectories it never saw "
                 "with --episodes or --splits"
             )
-        common = set(int(e) for e in held_out[0])
+        common = {int(e) for e in held_out[0]}
         for h in held_out[1:]:
             common &= {int(e) for e in h}
         if not common:

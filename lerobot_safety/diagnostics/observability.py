@@ -151,7 +151,7 @@ def observability_table(
         if not per_seed:
             raise ValueError(f"observability probe of {name!r} failed for every seed: {last_err}")
         row: dict[str, Any] = {"modality": name, "dim": int(emb.shape[1]), "n": int(emb.shape[0]),
-                               "n_trajectories": int(len(np.unique(groups))),
+                               "n_trajectories": len(np.unique(groups)),
                                "unsafe_fraction": float(np.mean(labels))}
         for key in _PROBE_FIELDS:
             vals = np.array([r[key] for r in per_seed], dtype=np.float64)

@@ -25,7 +25,11 @@ Action convention (see :mod:`lerobot_safety.world_models.rssm`): the window ``s 
 is filtered on frames ``s .. s+history-1`` from the zero state (as in training, whose windows also start
 from the zero state); imagination from the posterior at ``t = s+history-1`` under
 ``a_t, ..., a_{t+horizon-1}`` yields the priors at ``t+1 .. t+horizon``, compared with the labels of
-those frames.
+those frames. These indices count world-model steps: for a model with ``frame_skip = k`` step ``i`` of a
+window is frame ``s + i k`` of the episode and its action the env action at that frame
+(:func:`~lerobot_safety.diagnostics.models.wm_actions`, through
+:func:`~lerobot_safety.world_models.base.subsample_actions`). The observability probe embeds single frames
+(no filtering), so it does not depend on ``frame_skip``.
 
 The code lives in :mod:`~lerobot_safety.diagnostics.frames` (dataset reading, episode selection),
 :mod:`~lerobot_safety.diagnostics.models` (world models fed with frames),
@@ -34,7 +38,13 @@ module is the pipelines' public face and re-exports their API.
 """
 
 from lerobot_safety.diagnostics.frames import SafetyFrames, load_safety_frames, resolve_episodes
-from lerobot_safety.diagnostics.models import WorldModel, check_frames, load_world_model, model_inputs
+from lerobot_safety.diagnostics.models import (
+    WorldModel,
+    check_frames,
+    load_world_model,
+    model_inputs,
+    wm_actions,
+)
 from lerobot_safety.diagnostics.observability import (
     RAW_FEATURES,
     diagnose_observability,
@@ -51,6 +61,7 @@ from lerobot_safety.diagnostics.rollout import (
     filter_and_imagine,
     latent_state_predictions,
     make_windows,
+    model_windows,
 )
 
 __all__ = [
@@ -70,8 +81,10 @@ __all__ = [
     "load_world_model",
     "make_windows",
     "model_inputs",
+    "model_windows",
     "observability_markdown",
     "observability_table",
     "raw_signal_embeddings",
     "resolve_episodes",
+    "wm_actions",
 ]

@@ -12,9 +12,7 @@ import torch
 from tqdm.auto import tqdm
 
 from lerobot_safety.data.schema import (
-    ACTION_KEY,
     MODALITIES,
-    STATE_KEY,
     check_safety_dataset_features,
     image_key,
     recorded_modalities,
@@ -38,25 +36,37 @@ from lerobot_safety.diagnostics.models import (
     check_frames,
     model_inputs,
     unique_names,
+    wm_actions,
 )
 from lerobot_safety.diagnostics.plots import new_figure
+from lerobot_safety.world_models.base import wm_frame_offsets
 
 
 # ==================================================================================================
 # rollout
 # ==================================================================================================
 def make_windows(
-    frames: SafetyFrames, length: int, stride: int = 1, episodes: Sequence[int] | None = None
+    frames: SafetyFrames, length: int, stride: int = 1, episodes: Sequence[int] | None = None, frame_skip: int = 1,
 ) -> np.ndarray:
-    """Row indices ``[W, length]`` of every window of ``length`` consecutive frames inside one episode,
-    starting at frames ``0, stride, 2 stride, ...`` of each episode (windows never cross episodes)."""
+    """Row indices ``[W, length]`` of every window of ``length`` world-model steps inside one episode: frames
+    ``s, s + k, ..., s + (length - 1) k`` with ``k = frame_skip``
+    (:func:`~lerobot_safety.world_models.base.wm_frame_offsets`, as the training windows), starting at
+    frames ``0, stride, 2 stride, ...`` of each episode (``stride`` in env frames; windows never cross
+    episodes)."""
     if length < 1 or stride < 1:
         raise ValueError(f"window length and stride must be >= 1; got {length}, {stride}")
+    offsets = np.asarray(wm_frame_offsets(length, frame_skip), dtype=np.int64)
     slices = frames.episode_slices()
     keep = set(slices) if episodes is None else {int(e) for e in episodes}
-    wins = [np.arange(s, s + length) for e, (a, b) in slices.items() if e in keep
-            for s in range(a, b - length + 1, stride)]
+    wins = [s + offsets for e, (a, b) in slices.items() if e in keep
+            for s in range(a, b - int(offsets[-1]), stride)]
     return np.stack(wins) if wins else np.empty((0, length), dtype=np.int64)
+
+
+def model_windows(wm: WorldModel, frames: SafetyFrames, length: int, stride: int = 1,
+                  episodes: Sequence[int] | None = None) -> np.ndarray:
+    """:func:`make_windows` on the world model's clock (its ``frame_skip``)."""
+    return make_windows(frames, length, stride, episodes, frame_skip=int(wm.model.frame_skip))
 
 
 @torch.no_grad()
@@ -66,6 +76,8 @@ def filter_and_imagine(
 ) -> dict[str, Any]:
     """Open-loop predictions on ``windows`` ``[W, history + horizon]`` (batched over windows).
 
+    ``history`` and ``horizon`` count world-model steps: the windows' frames are ``frame_skip`` apart
+    (:func:`model_windows`) and the actions are those of the world-model steps (:func:`wm_actions`).
     Returns ``margin`` / ``pred_unsafe`` / ``true_unsafe`` of the imagined steps ``[W, horizon]`` and,
     for the window indices in ``keep_features``, the imagined features ``features`` ``[K, horizon, F]``.
     """
@@ -83,7 +95,7 @@ def filter_and_imagine(
                       disable=not progress, leave=False):
         rows = windows[start : start + batch_size]
         obs, actions = model_inputs(wm, frames, rows[:, :history])
-        act_all = _actions(wm, frames, rows[:, history - 1 : history - 1 + horizon])  # a_t .. a_{t+H-1}
+        act_all = wm_actions(wm, frames, rows[:, history - 1 : history - 1 + horizon])  # a_t .. a_{t+H-1}
         f = model.imagine(model.filter(obs, actions)[:, -1], act_all, sample=False)
         margins.append(model.margin(f).float().cpu())
         sel = np.flatnonzero(keep[start : start + len(rows)])
@@ -98,21 +110,12 @@ def filter_and_imagine(
     return out
 
 
-def _actions(wm: WorldModel, frames: SafetyFrames, rows: np.ndarray) -> torch.Tensor:
-    """Model-unit actions of ``rows`` (through the preprocessor, without decoding images twice)."""
-    batch = {ACTION_KEY: torch.from_numpy(frames.action[rows]).to(wm.device)}
-    if frames.state is not None:  # LeRobot's processor pipeline needs an observation in the batch
-        batch[STATE_KEY] = torch.from_numpy(frames.state[rows]).to(wm.device)
-    if wm.preprocessor is not None:
-        batch = wm.preprocessor(batch)
-    return batch[ACTION_KEY].to(device=wm.device, dtype=torch.float32)
-
-
 @torch.no_grad()
 def latent_state_predictions(wm: WorldModel, frames: SafetyFrames, windows: np.ndarray, batch_size: int = 256,
                              progress: bool = True) -> dict[str, np.ndarray]:
-    """Latent-state check: filter each window ``[W, L]`` (posterior mean from the zero state) and classify
-    the posterior after its ``L``-th frame (unsafe iff ``l(f) < 0``) against the label of that frame."""
+    """Latent-state check: filter each window ``[W, L]`` (posterior mean from the zero state; ``L`` world-model
+    steps, frames ``frame_skip`` apart, :func:`model_windows`) and classify the posterior after its ``L``-th
+    frame (unsafe iff ``l(f) < 0``) against the label of that frame."""
     check_frames(wm, frames)
     model = wm.eval().model
     margins = []
@@ -249,7 +252,9 @@ def diagnose_rollout(
 ) -> dict[str, Any]:
     """Open-loop safety classification of one or two world models on held-out trajectories.
 
-    Writes ``rollout.json``, ``rollout.md``, ``rollout_per_step.png`` and strips
+    ``history``, ``horizon`` and ``latent_history`` count world-model steps (``frame_skip`` env steps each;
+    two models must share their ``frame_skip``, so that they are compared on the same windows); ``stride``
+    is in env frames. Writes ``rollout.json``, ``rollout.md``, ``rollout_per_step.png`` and strips
     ``strip_<model>_<modality>_<k>.png`` to ``out_dir``; returns the JSON content. ``max_windows``
     subsamples the windows (with ``seed``) to bound the cost.
     """
@@ -260,6 +265,11 @@ def diagnose_rollout(
     check_safety_dataset_features(ds.meta.features)
     models = [as_world_model(w, device) for w in world_models]
     unique_names(models)
+    skips = {wm.name: int(wm.model.frame_skip) for wm in models}
+    if len(set(skips.values())) != 1:
+        raise ValueError(f"the world models run on different clocks (frame_skip {skips}); compare models of one "
+                         "frame_skip, or diagnose each alone")
+    frame_skip = next(iter(skips.values()))
     mods = sorted({m for wm in models for m in wm.image_inputs + wm.image_targets},
                   key=lambda m: MODALITIES.index(m) if m in MODALITIES else 99)
     for wm in models:
@@ -272,27 +282,30 @@ def diagnose_rollout(
     chosen, source = resolve_episodes(available, episodes=episodes, splits_file=splits_file, split=split,
                                       held_out=[wm.held_out_episodes for wm in models])
     frames = load_safety_frames(ds, episodes=chosen, modalities=mods, progress=progress)
-    windows = make_windows(frames, history + horizon, stride)
+    windows = make_windows(frames, history + horizon, stride, frame_skip=frame_skip)
     if len(windows) == 0:
-        raise ValueError(f"no episode of the {len(chosen)} selected ones has {history + horizon} frames "
-                         f"(history {history} + horizon {horizon}); longest: "
+        raise ValueError(f"no episode of the {len(chosen)} selected ones has {history + horizon} world-model steps "
+                         f"(history {history} + horizon {horizon}, frame_skip {frame_skip}: "
+                         f"{(history + horizon - 1) * frame_skip + 1} frames); longest: "
                          f"{max(b - a for a, b in frames.episode_slices().values())}")
     n_all_windows = len(windows)
     windows = _subsample(windows, max_windows, seed)
-    lat_windows = _subsample(make_windows(frames, latent_history, stride), max_windows, seed)
+    lat_windows = _subsample(make_windows(frames, latent_history, stride, frame_skip=frame_skip), max_windows, seed)
     truth = frames.unsafe[windows[:, history:]]
     strip_idx = _strip_windows(truth, n_strips, seed)
 
     result: dict[str, Any] = {
         "dataset": str(frames.root), "episodes": chosen, "episodes_source": source,
         "history": history, "horizon": horizon, "latent_history": latent_history, "stride": stride,
-        "n_windows": int(len(windows)), "n_windows_available": int(n_all_windows),
+        "frame_skip": frame_skip,
+        "n_windows": len(windows), "n_windows_available": int(n_all_windows),
         "unsafe_fraction": float(truth.mean()), "models": {}, "disagreement": None, "plots": [],
     }
     preds, per_step = {}, {}
-    md = [f"## Open-loop safety classification\n\nDataset {frames.root}, {len(chosen)} episodes ({source}); "
-          f"{len(windows)} windows of {history} filtered + {horizon} imagined steps (stride {stride}); "
-          f"unsafe fraction of the imagined steps' labels {truth.mean():.3f}.\n"]
+    md = [(f"## Open-loop safety classification\n\nDataset {frames.root}, {len(chosen)} episodes ({source}); "
+          f"{len(windows)} windows of {history} filtered + {horizon} imagined world-model steps (frame_skip "
+          f"{frame_skip}, stride {stride}); "
+          f"unsafe fraction of the imagined steps' labels {truth.mean():.3f}.\n")]
     open_tables, latent_tables = {}, {}
     for wm in models:
         roll = filter_and_imagine(wm, frames, windows, history, horizon, batch_size, progress, keep_features=strip_idx)
@@ -323,8 +336,8 @@ def diagnose_rollout(
                     path = plot_frame_strips(
                         frames.images[m][rows], _to_uint8_frames(decoded[j]), roll["true_unsafe"][w_idx],
                         roll["pred_unsafe"][w_idx], out / f"strip_{wm.name}_{m}_{j}.png",
-                        f"{wm.name}: real vs imagined {m}, episode {ep}, frames {fr}..{fr + horizon - 1} "
-                        f"(after {history} filtered)",
+                        f"{wm.name}: real vs imagined {m}, episode {ep}, frames {fr}..{fr + (horizon - 1) * frame_skip}"
+                        + (f" every {frame_skip}" if frame_skip > 1 else "") + f" (after {history} filtered)",
                     )
                     result["plots"].append(path.name)
         result["models"][wm.name] = entry
