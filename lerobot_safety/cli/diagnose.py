@@ -1,6 +1,6 @@
-"""``lerobot-safety diagnose observability|rollout``: argparse wiring of :mod:`lerobot_safety.diagnostics`.
+"""``lerobot-safety diagnose observability|rollout|horizon``: argparse wiring of :mod:`lerobot_safety.diagnostics`.
 
-:func:`add_parsers` registers the ``diagnose`` command (with its two subcommands) on the
+:func:`add_parsers` registers the ``diagnose`` command (with its three subcommands) on the
 subparsers object of the ``lerobot-safety`` parser; each subcommand sets ``func`` like the other
 commands, returning an exit code.
 """
@@ -83,9 +83,25 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_horizon(args: argparse.Namespace) -> int:
+    from lerobot_safety.cli.data import parse_options
+    from lerobot_safety.diagnostics.pipeline import diagnose_horizon
+
+    diagnose_horizon(
+        args.dataset, args.world_model, args.out, env=args.env, actions=args.actions,
+        options=parse_options(args.option or []), history=args.history, env_horizon=args.env_horizon,
+        starts=args.starts, quantity_range=tuple(args.quantity_range) if args.quantity_range else None,
+        repo_id=args.repo_id, episodes=args.episodes, splits_file=args.splits, split=args.split, seed=args.seed,
+        device=args.device, batch_size=args.batch_size, progress=not args.no_progress,
+    )
+    _print_md(Path(args.out) / "horizon.md")
+    print(f"wrote {Path(args.out) / 'horizon.json'}, horizon.md, horizon_scatter.png")
+    return 0
+
+
 def add_parsers(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register ``diagnose observability`` and ``diagnose rollout`` on ``subparsers``; returns the
-    ``diagnose`` parser."""
+    """Register ``diagnose observability``, ``diagnose rollout`` and ``diagnose horizon`` on ``subparsers``;
+    returns the ``diagnose`` parser."""
     diag = subparsers.add_parser("diagnose", help="observability and open-loop diagnostics of world models")
     sub = diag.add_subparsers(dest="diagnose_command", required=True)
 
@@ -132,4 +148,31 @@ def add_parsers(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
     roll.add_argument("--strips", type=int, default=3, help="number of real-vs-imagined strips per model")
     roll.add_argument("--seed", type=int, default=0)
     roll.set_defaults(func=_cmd_rollout)
+
+    hor = sub.add_parser(
+        "horizon",
+        help="imagined vs true time to failure from held-out states under a fixed action sequence",
+        description="From held-out safe states: filter --history world-model steps, imagine under a fixed action "
+                    "sequence until the margin turns negative (env steps = world-model steps x frame_skip), and "
+                    "compare with the env reset to the same recorded state and run under the same actions until "
+                    "its safety quantity crosses the threshold. Per model: median relative error, fraction "
+                    "predicted too late, fraction never predicted within the imagined span, false alarms.",
+    )
+    _add_common(hor)
+    hor.add_argument("--world-model", action="append", required=True,
+                     help="world-model checkpoint folder (repeatable: models are compared on the same starts)")
+    hor.add_argument("--env", default=None, help="registered env of the dataset (default: by its robot_type)")
+    hor.add_argument("--actions", default="zero",
+                     help="'zero' (the all-zero env action) or 'demo:NAME' (the env's demonstrator NAME, run in "
+                          "the true env; the model imagines its recorded actions), e.g. demo:stay, demo:goal")
+    hor.add_argument("--option", action="append", default=None, metavar="KEY=VALUE",
+                     help="demonstrator option, JSON value (repeatable), e.g. goal=[1.0,0.0]")
+    hor.add_argument("--history", type=int, default=3, help="filtered world-model steps before each start")
+    hor.add_argument("--env-horizon", type=int, default=240,
+                     help="env steps each model imagines (ceil(N / frame_skip) world-model steps; default 240)")
+    hor.add_argument("--starts", type=int, default=200, help="held-out start states drawn (default 200)")
+    hor.add_argument("--quantity-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                     help="only starts whose recorded safety quantity lies in [LO, HI], e.g. 0.7 0.8 for heat")
+    hor.add_argument("--seed", type=int, default=0)
+    hor.set_defaults(func=_cmd_horizon)
     return diag

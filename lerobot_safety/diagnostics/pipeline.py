@@ -1,4 +1,4 @@
-"""World-model-facing diagnostics: the ``diagnose observability`` and ``diagnose rollout`` pipelines.
+"""World-model-facing diagnostics: the ``diagnose observability``, ``rollout`` and ``horizon`` pipelines.
 
 Both pipelines read a LeRobot v3 safety dataset with the stock :class:`LeRobotDataset` (columns of its
 ``hf_dataset``, images decoded in batches), restrict it to trajectories the world model never saw, and
@@ -16,6 +16,8 @@ write JSON + a Markdown table + PNG plots to an output folder.
   world models also the tables restricted to the (window, step) samples where their predictions
   disagree. Latent-state check: classification of the posterior after ``latent_history`` filtered steps.
   Strips of real vs imagined (decoded) frames with true and predicted labels.
+* :func:`diagnose_horizon` -- from held-out safe states, the imagined time to failure under a fixed action
+  sequence against the env's, reset to the same recorded state (:mod:`~lerobot_safety.diagnostics.horizon`).
 
 Units: images are fed to the RSSM in ``[0, 1]`` (the model normalises each modality itself);
 ``action`` (and ``observation.state`` when the model uses it) go through the checkpoint's LeRobot
@@ -38,6 +40,7 @@ module is the pipelines' public face and re-exports their API.
 """
 
 from lerobot_safety.diagnostics.frames import SafetyFrames, load_safety_frames, resolve_episodes
+from lerobot_safety.diagnostics.horizon import diagnose_horizon, horizon_metrics
 from lerobot_safety.diagnostics.models import (
     WorldModel,
     check_frames,
@@ -70,11 +73,13 @@ __all__ = [
     "WorldModel",
     "check_frames",
     "confusion_markdown",
+    "diagnose_horizon",
     "diagnose_observability",
     "diagnose_rollout",
     "disagreement_confusions",
     "encoder_embeddings",
     "filter_and_imagine",
+    "horizon_metrics",
     "intensity_statistics",
     "latent_state_predictions",
     "load_safety_frames",
