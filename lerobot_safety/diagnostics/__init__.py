@@ -11,6 +11,7 @@ from lerobot_safety.diagnostics.stats import (
     SafetyConfusion,
     observability_probe,
     safety_confusion,
+    two_proportion_test,
     wilson_interval,
 )
 
@@ -23,6 +24,7 @@ __all__ = [
     "plot_intervention_histogram",
     "plot_rate_bars",
     "safety_confusion",
+    "two_proportion_test",
     "wilson_interval",
 ]
 

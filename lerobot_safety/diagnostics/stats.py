@@ -7,7 +7,7 @@ Three tools live here:
   temperature-scaled linear probe.
 * :func:`safety_confusion` -- the TS / FS / FU / TU table of open-loop safety predictions and F1.
 * :func:`wilson_interval` -- Wilson score interval for a binomial rate, with Newcombe's (1998)
-  continuity correction (his method 4) by default.
+  continuity correction (his method 4) by default; :func:`two_proportion_test` compares two such rates.
 
 Label convention everywhere: ``1`` (or ``True``) means *unsafe*, ``0`` (``False``) means *safe*.
 """
@@ -31,6 +31,7 @@ __all__ = [
     "observability_probe",
     "safety_confusion",
     "to_numpy",
+    "two_proportion_test",
     "wilson_interval",
 ]
 
@@ -696,3 +697,40 @@ def wilson_interval(
     low = 0.0 if r == 0 else min(max(low, 0.0), 1.0)
     high = 1.0 if r == n else min(max(high, 0.0), 1.0)
     return low, high
+
+
+def two_proportion_test(successes_a: int, n_a: int, successes_b: int, n_b: int,
+                        alternative: str = "greater") -> tuple[float, float]:
+    """Pooled two-proportion z-test of ``p_a`` vs ``p_b`` (the score test of equal binomial rates).
+
+    With ``p = (r_a + r_b) / (n_a + n_b)``: ``z = (r_a/n_a - r_b/n_b) / sqrt(p (1 - p) (1/n_a + 1/n_b))``;
+    ``alternative`` ``"greater"`` (H1: ``p_a > p_b``, p-value ``1 - Phi(z)``), ``"less"`` or ``"two-sided"``.
+    Equal rates of 0 or 1 in both samples (no variance) give ``z = 0`` and p-value 1 (0.5 one-sided is not
+    meaningful there: nothing can be told apart).
+
+    Returns:
+        ``(z, p_value)``.
+
+    Raises:
+        ValueError: counts as in :func:`wilson_interval`, or an unknown ``alternative``.
+    """
+    if alternative not in ("greater", "less", "two-sided"):
+        raise ValueError(f"alternative must be 'greater', 'less' or 'two-sided'; got {alternative!r}")
+    counts = []
+    for r, n, name in ((successes_a, n_a, "a"), (successes_b, n_b, "b")):
+        r, n = _as_count(r, f"successes_{name}"), _as_count(n, f"n_{name}")
+        if n <= 0 or not 0 <= r <= n:
+            raise ValueError(f"sample {name} needs n > 0 and 0 <= successes <= n; got successes={r}, n={n}")
+        counts.append((r, n))
+    (ra, na), (rb, nb) = counts
+    pooled = (ra + rb) / (na + nb)
+    var = pooled * (1.0 - pooled) * (1.0 / na + 1.0 / nb)
+    if var == 0.0:
+        return 0.0, 1.0
+    z = (ra / na - rb / nb) / math.sqrt(var)
+    norm = NormalDist()
+    if alternative == "greater":
+        return z, 1.0 - norm.cdf(z)
+    if alternative == "less":
+        return z, norm.cdf(z)
+    return z, 2.0 * (1.0 - norm.cdf(abs(z)))

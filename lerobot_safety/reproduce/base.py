@@ -78,6 +78,7 @@ class PipelineStudy:
 
     study: ClassVar[str]
     profiles: ClassVar[Mapping[str, Any]]
+    configs: ClassVar[Path]  # the study's shipped ``configs/`` folder
 
     def __init__(self, out: str | Path, profile: str = "cpu", seed: int = 0, device: str | None = None,
                  progress: bool = True, jobs: int | None = None):
@@ -106,6 +107,21 @@ class PipelineStudy:
 
     def path(self, stage: str, *parts: str) -> Path:
         return self.out / stage / Path(*parts) if parts else self.out / stage
+
+    def config(self, name: str) -> Path:
+        """The shipped config ``configs/<name>_<profile.wm_profile>.json`` a stage starts from."""
+        return self.configs / f"{name}_{self.profile.wm_profile}.json"
+
+    def train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict[str, Any], desc: str,
+              policy: dict[str, Any] | None = None) -> dict[str, float]:
+        """A stage's ``lerobot-train`` run (:func:`~lerobot_safety.reproduce.train.train_into`) on the study's
+        device and seed; ``policy``'s raw policy fields replace the config's, and the image fields follow the
+        profile's ``image_size``. Returns the metrics of the last logged step."""
+        from lerobot_safety.reproduce.train import policy_for_image_size, train_into
+
+        return train_into(tmp, config, dataset, steps, {"policy.device": self.device, "seed": self.seed, **overrides},
+                          desc=desc, progress=self.progress,
+                          policy={**(policy or {}), **policy_for_image_size(config, self.profile.image_size)})
 
     def stages(self) -> list[Stage]:
         """The study's stages (without the report), as a graph."""

@@ -93,6 +93,29 @@ def config_for_dataset(config: str | Path, dataset: Path, out: Path, policy: dic
     return out
 
 
+def policy_for_image_size(config: str | Path, size: int) -> dict[str, Any]:
+    """The policy fields of a shipped ``lerobot-train`` config that follow a run's image size: ``image_size``
+    (policy types that have it) and the height / width of the ``VISUAL`` input features the config declares
+    (e.g. LeRobot's diffusion policy)."""
+    from dataclasses import fields
+
+    import lerobot.policies  # noqa: F401  (registers LeRobot's policy types)
+    from lerobot.configs import PreTrainedConfig
+
+    import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+
+    policy = json.loads(Path(config).read_text())["policy"]
+    updates: dict[str, Any] = {}
+    if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy["type"]))}:
+        updates["image_size"] = size
+    features = policy.get("input_features")
+    if features:
+        updates["input_features"] = {
+            key: {**ft, "shape": [ft["shape"][0], size, size]} if ft["type"] == "VISUAL" else ft
+            for key, ft in features.items()}
+    return updates
+
+
 def train_into(tmp: Path, config: str | Path, dataset: Path, steps: int, overrides: dict[str, Any], *,
                desc: str, progress: bool = True, policy: dict[str, Any] | None = None) -> dict[str, float]:
     """A pipeline stage's training: ``lerobot-train`` from ``config`` on ``dataset`` into ``tmp/model``.

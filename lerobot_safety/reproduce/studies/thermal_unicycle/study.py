@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from lerobot_safety.reproduce.base import PipelineStudy
 from lerobot_safety.reproduce.stages import Stage
-from lerobot_safety.reproduce.train import train_into
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 VARIANTS = ("rgb", "mm", "rgb_mm")
@@ -98,45 +97,16 @@ def _json(path: Path) -> Any:
     return json.loads(path.read_text())
 
 
-def _image_features(size: int) -> dict[str, Any]:
-    return {"observation.images.rgb": {"type": "VISUAL", "shape": [3, size, size]},
-            "observation.state": {"type": "STATE", "shape": [4]}}
-
-
-def _policy_for_image_size(config: Path, size: int) -> dict[str, Any]:
-    """The policy fields of a shipped config that follow the run's image size."""
-    import lerobot.policies  # noqa: F401  (registers LeRobot's policy types)
-    from lerobot.configs import PreTrainedConfig
-
-    import lerobot_safety.policies  # noqa: F401  (registers our policy types)
-
-    policy_type = _json(config)["policy"]["type"]
-    updates: dict[str, Any] = {}
-    if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))}:
-        updates["image_size"] = size
-    if policy_type == "diffusion":
-        updates["input_features"] = _image_features(size)
-    return updates
-
-
 class ThermalUnicycleStudy(PipelineStudy):
     study = "thermal_unicycle"
     profiles = PROFILES
+    configs = CONFIGS
 
     def _env_cfg(self, **kw):
         from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleEnv
 
         return ThermalUnicycleEnv(**{"image_size": self.profile.image_size,
                                      "episode_length": self.profile.episode_length, **kw})
-
-    def config(self, name: str) -> Path:
-        """The shipped config ``configs/<name>_<profile>.json`` this run starts from."""
-        return CONFIGS / f"{name}_{self.profile.wm_profile}.json"
-
-    def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
-        return train_into(tmp, config, dataset, steps, {"policy.device": self.device, "seed": self.seed, **overrides},
-                          desc=desc, progress=self.progress,
-                          policy=_policy_for_image_size(config, self.profile.image_size))
 
     # ------------------------------------------------------------------ stages
     def stage_dataset(self, tmp: Path) -> tuple[str, dict]:
@@ -157,7 +127,7 @@ class ThermalUnicycleStudy(PipelineStudy):
     def stage_world_model(self, variant: str):
         def run(tmp: Path) -> tuple[str, dict]:
             heldout = _json(self.path("dataset", "splits.json"))["splits"]["heldout"]
-            metrics = self._train(
+            metrics = self.train(
                 tmp, self.config(f"rssm_{variant}"), self.path("dataset", "dataset"),
                 self.profile.wm_steps, {"policy.val_episodes": heldout, **self.profile.wm_overrides},
                 desc=f"world model {variant}",
@@ -171,7 +141,7 @@ class ThermalUnicycleStudy(PipelineStudy):
         def run(tmp: Path) -> tuple[str, dict]:
             # one config for the three variants: the run names its job after the variant
             job = f"thermal_unicycle_hj_filter_{variant}_{self.profile.wm_profile}"
-            metrics = self._train(
+            metrics = self.train(
                 tmp, self.config("hj_filter"), self.path("dataset", "dataset"), self.profile.hj_steps,
                 {"job_name": job, "policy.world_model_path": str(self.path(f"wm_{variant}", "model")),
                  **self.profile.hj_overrides},
@@ -261,7 +231,7 @@ class ThermalUnicycleStudy(PipelineStudy):
         demos = record_dataset(episodes=p.demo_episodes, root=tmp / "demos", seed=self.seed + 1,
                                image_size=p.image_size, policy="goal", options={"goal": (0.0, 0.0)},
                                progress=self.progress)
-        metrics = self._train(tmp, self.config("diffusion_nominal"),
+        metrics = self.train(tmp, self.config("diffusion_nominal"),
                               demos, p.nominal_steps, p.nominal_overrides, desc="diffusion nominal")
         shutil.rmtree(demos)
         return f"{p.demo_episodes} demonstrations, trained {p.nominal_steps} steps; last loss {metrics.get('loss')}", {}
