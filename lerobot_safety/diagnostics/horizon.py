@@ -236,14 +236,14 @@ def _plot(per_model: Mapping[str, Mapping[str, np.ndarray]], path: Path, title: 
     ax = fig.add_subplot()
     top = max([int(d["span"]) for d in per_model.values()] + [1])
     never_y = 1.08 * top
-    for name, d in per_model.items():
-        t, p = d["true"], d["pred"]
+    for i, (name, d) in enumerate(per_model.items()):
+        t, p, color = d["true"], d["pred"], f"C{i}"
         crosses = (t >= 1) & (t <= d["span"])
         hit = crosses & (p >= 0)
-        ax.scatter(t[hit], p[hit], s=14, alpha=0.6, label=f"{name} (k={d['frame_skip']})")
+        ax.scatter(t[hit], p[hit], s=14, alpha=0.6, color=color, label=f"{name} (k={d['frame_skip']})")
         miss = crosses & (p < 0)
         if miss.any():
-            ax.scatter(t[miss], np.full(int(miss.sum()), never_y), marker="x", s=16, alpha=0.6,
+            ax.scatter(t[miss], np.full(int(miss.sum()), never_y), marker="x", s=16, alpha=0.6, color=color,
                        label=f"{name}: never within {int(d['span'])}")
     ax.plot([0, top], [0, top], color="grey", linewidth=1, linestyle="--", label="imagined = true")
     ax.set_xlabel("true env steps to failure")
