@@ -19,7 +19,8 @@ span (``crossing``): the median signed and absolute relative error ``(T_pred - T
 predicted ones; ``too_late``: the fraction whose first predicted unsafe world-model step comes after the first
 world-model step at or after the true crossing (``ceil(T_true / k)``), never predicted included; ``never``:
 the fraction not predicted within the imagined horizon. Over the starts that stay safe: ``false_alarm``, the
-fraction predicted to fail. A start whose env terminates (e.g. leaves the valid state space) before the span
+fraction predicted to fail; over all uncensored starts: ``alarm_at_start``, the fraction whose filtered latent is
+unsafe already (a step-0 prediction: the margin head's error at the state, not imagination). A start whose env terminates (e.g. leaves the valid state space) before the span
 ends without crossing is censored and left out.
 """
 
@@ -210,6 +211,7 @@ def horizon_metrics(true_steps: np.ndarray, steps_run: np.ndarray, pred_steps: n
         "median_abs_rel_error": float(np.median(np.abs(rel))) if rel.size else None,
         "too_late": frac(late, n_cross), "never": frac(crosses & ~predicted, n_cross),
         "false_alarm": frac(stays_safe & predicted, n_safe),
+        "alarm_at_start": frac((pred_steps == 0) & ~censored, int((~censored).sum())),
         "median_true_steps": float(np.median(true_steps[crosses])) if n_cross else None,
         "median_pred_steps": float(np.median(pred_steps[both])) if both.any() else None,
     }
@@ -218,16 +220,17 @@ def horizon_metrics(true_steps: np.ndarray, steps_run: np.ndarray, pred_steps: n
 def horizon_markdown(metrics: Mapping[str, Mapping[str, Any]], title: str) -> str:
     lines = [f"### {title}", "",
              ("| model | frame_skip | imagined (env steps) | n crossing | median rel. error | median abs rel. error "
-             "| too late | never | n safe | false alarm | censored |"),
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| too late | never | n safe | false alarm | alarm at start | censored |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, m in metrics.items():
         cols = [name, str(m["frame_skip"]), str(m["span_env_steps"]), str(m["n_crossing"]),
                 fmt(m["median_rel_error"]), fmt(m["median_abs_rel_error"]), fmt(m["too_late"]), fmt(m["never"]),
-                str(m["n_safe"]), fmt(m["false_alarm"]), str(m["n_censored"])]
+                str(m["n_safe"]), fmt(m["false_alarm"]), fmt(m["alarm_at_start"]), str(m["n_censored"])]
         lines.append("| " + " | ".join(cols) + " |")
     lines += ["", ("Relative error (T_pred - T_true) / T_true in env steps (negative: predicted early) over the "
                   "crossing starts the model predicts; too late: predicted at a later world-model step than the first "
-                  "one at or after the true crossing, or never; never: not predicted within the imagined span.")]
+                  "one at or after the true crossing, or never; never: not predicted within the imagined span; alarm at "
+                  "start: the filtered latent itself is unsafe (predicted at step 0), over all uncensored starts.")]
     return "\n".join(lines) + "\n"
 
 

@@ -39,6 +39,10 @@ def test_metrics_by_hand():
     # k = 4: the first world-model steps at/after the true crossings are 3, 3, 2, 2; predicted 3, 2, never, 2
     assert m["too_late"] == pytest.approx(1 / 4) and m["never"] == pytest.approx(1 / 4)
     assert m["false_alarm"] == pytest.approx(1.0)  # start 3 stays safe, predicted to fail at 16
+    assert m["alarm_at_start"] == 0.0
+    m0 = horizon_metrics(np.array([3, -1, -1]), np.array([8, 8, 2]), np.array([0, 0, 0]), frame_skip=1, span=8)
+    assert m0["alarm_at_start"] == 1.0 and m0["n_censored"] == 1  # starts 0 and 1 (start 2 is censored)
+    assert m0["too_late"] == 0.0 and m0["median_rel_error"] == -1.0
     # at k = 1 the predictions 12 for a crossing at 10 and 8 for one at 7 are late too (and 5: never)
     assert horizon_metrics(true, run, pred, frame_skip=1, span=40)["too_late"] == pytest.approx(3 / 4)
     # a crossing beyond the span is not a crossing of this model: 10 > 8
