@@ -25,6 +25,17 @@ def cli(name: str) -> str:
     return found
 
 
+def walk_json(obj, path=""):
+    """Every ``(path, value)`` of a JSON-like tree (dicts and lists), children before their parent."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from walk_json(v, f"{path}/{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from walk_json(v, f"{path}[{i}]")
+    yield path, obj
+
+
 @pytest.fixture(scope="session")
 def tiny_unicycle_dataset(tmp_path_factory) -> Path:
     """A small recorded Thermal Unicycle safety dataset (16x16 images), shared by the session."""

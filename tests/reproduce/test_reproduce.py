@@ -6,7 +6,7 @@ import re
 import subprocess
 
 import pytest
-from conftest import cli
+from conftest import cli, walk_json
 
 from lerobot_safety.reproduce.stages import Pipeline
 
@@ -171,19 +171,9 @@ def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     proc = subprocess.run([cli("lerobot-safety"), "reproduce", "thermal_unicycle", "--profile", "tiny",
                            "--out", str(out), "--seed", "0", "--device", "cpu"],
-                          capture_output=True, text=True, timeout=3000)
+                          check=False, capture_output=True, text=True, timeout=3000)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, proc
-
-
-def _walk(obj, path=""):
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _walk(v, f"{path}/{k}")
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield from _walk(v, f"{path}[{i}]")
-    yield path, obj
 
 
 def test_report_has_every_table_and_consistent_numbers(study):
@@ -201,14 +191,14 @@ def test_report_has_every_table_and_consistent_numbers(study):
     assert 0 < numbers["elapsed_wall_time_s"] <= numbers["total_wall_time_s"] + 5  # stages overlap
     assert "**elapsed**" in report
     checked_fractions = checked_intervals = 0
-    for path, value in _walk(numbers["results"]):
+    for path, value in walk_json(numbers["results"]):
         if isinstance(value, dict) and {"ts", "fs", "fu", "tu"} <= set(value) and value.get("n"):
             assert value["ts"] + value["fs"] + value["fu"] + value["tu"] == pytest.approx(1.0), path
             checked_fractions += 1
-        if isinstance(value, dict) and {"rate", "low", "high"} <= set(value) and value["rate"] is not None:
-            if not math.isnan(value["rate"]):
-                assert value["low"] - 1e-9 <= value["rate"] <= value["high"] + 1e-9, path
-                checked_intervals += 1
+        if (isinstance(value, dict) and {"rate", "low", "high"} <= set(value) and value["rate"] is not None
+                and not math.isnan(value["rate"])):
+            assert value["low"] - 1e-9 <= value["rate"] <= value["high"] + 1e-9, path
+            checked_intervals += 1
     assert checked_fractions >= 4 and checked_intervals >= 6
     assert "up to date" not in proc.stdout  # a fresh run computed every stage
     for text in [*out.rglob("*.md"), *out.rglob("*.json")]:
@@ -220,7 +210,7 @@ def test_rerun_skips_finished_stages(study):
     before = (out / "report.json").read_text()
     proc = subprocess.run([cli("lerobot-safety"), "reproduce", "thermal_unicycle", "--profile", "tiny",
                            "--out", str(out), "--seed", "0", "--device", "cpu"],
-                          capture_output=True, text=True, timeout=600)
+                          check=False, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     skipped = re.findall(r"\[(\w+)\] up to date", proc.stdout)
     assert set(skipped) >= {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm", "nominal",

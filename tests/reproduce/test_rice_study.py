@@ -7,7 +7,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import cli
+from conftest import cli, walk_json
 
 from lerobot_safety.diagnostics.stats import two_proportion_test, wilson_interval
 from lerobot_safety.evaluation import EpisodeRecord
@@ -121,16 +121,6 @@ def study(tmp_path_factory):
     return out, proc
 
 
-def _walk(obj, path=""):
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _walk(v, f"{path}/{k}")
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield from _walk(v, f"{path}[{i}]")
-    yield path, obj
-
-
 def test_report_has_every_section_and_table(study):
     from lerobot_safety.reproduce.studies.rice_pouring import SECTIONS
 
@@ -143,11 +133,12 @@ def test_report_has_every_section_and_table(study):
         assert (out / link).is_file(), f"broken image link {link}"
     # the must-hold section: the three findings, each stated as holds / does not hold
     must = report.split("## Must hold", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in must.splitlines() if line.startswith("| ") and "holds" in line.split("|")[2]]
+    rows = [line for line in must.splitlines() if line.startswith("| ") and not line.startswith(("| must", "|---"))]
     assert len(rows) == 4, must
-    assert all(re.search(r"\*\*(holds|does not hold)\*\*", r) for r in rows)
+    assert all(re.fullmatch(r"\| .+ \| \*\*(holds|does not hold)\*\* \| .+ \|", r) for r in rows), rows
     # the closed-loop table: both models x both fills, three rates each
-    table = [line for line in report.splitlines() if line.startswith(("| RGB |", "| RGB+tactile |"))]
+    table = [line for line in report.splitlines()
+             if line.startswith(("| RGB |", "| RGB+tactile |")) and re.search(r" \| (full|empty) \| ", line)]
     assert len(table) == 4 and all(line.count("[") == 3 for line in table)
     numbers = json.loads((out / "report.json").read_text())
     assert set(numbers["results"]) == {"dataset", "diagnostics", "mps_rgb", "mps_rgbt", "comparison"}
@@ -155,7 +146,7 @@ def test_report_has_every_section_and_table(study):
     assert [type(c["holds"]) for c in comparison["must_hold"]] == [bool] * 4
     assert 0.0 <= comparison["must_hold"][2]["p_value"] <= 1.0
     checked = 0
-    for path, value in _walk(numbers["results"]):
+    for path, value in walk_json(numbers["results"]):
         rate = value.get("rate") if isinstance(value, dict) and {"low", "high"} <= set(value) else None
         if rate is not None and not math.isnan(rate):
             assert value["low"] - 1e-9 <= rate <= value["high"] + 1e-9, path
@@ -164,7 +155,7 @@ def test_report_has_every_section_and_table(study):
     diag = numbers["results"]["diagnostics"]
     assert set(diag["observability"]) == {"raw", "rgb", "rgbt"} and diag["frame_skip"] == 2
     splits = json.loads((out / "dataset" / "splits.json").read_text())["splits"]
-    assert sorted(len(v) for v in splits.values()) == [5, 5, 40]  # 80 / 10 / 10 of 50 trajectories
+    assert [len(splits[k]) for k in ("train", "val", "test")] == [16, 2, 2]  # 80 / 10 / 10 of 20 trajectories
     assert not set(splits["train"]) & set(splits["val"] + splits["test"])
     assert "up to date" not in proc.stdout
     for text in [*out.rglob("*.md"), *out.rglob("*.json")]:
