@@ -44,6 +44,7 @@ def run(levels, dims, reps, groups, frames, decay, seed) -> list[dict]:
             rows.append({
                 "dim": dim, "level": level, "truth": truth, "reps": reps,
                 "coverage": float(np.mean((low_a <= truth) & (truth <= high_a))),
+                "misses_below": int(np.sum(truth < low_a)), "misses_above": int(np.sum(truth > high_a)),
                 "median_abs_error": float(np.median(np.abs(est_a - truth))),
                 "mean_error": float(np.mean(est_a - truth)),
                 "sd_estimate": float(np.std(est_a, ddof=1)),
@@ -51,7 +52,8 @@ def run(levels, dims, reps, groups, frames, decay, seed) -> list[dict]:
                 "median_seconds": statistics.median(secs),
             })
             r_ = rows[-1]
-            print(f"D={dim:5d} I/H={level:.2f}: coverage {r_['coverage']:.2f}  MAE(median) {r_['median_abs_error']:.3f}  "
+            print(f"D={dim:5d} I/H={level:.2f}: coverage {r_['coverage']:.2f} (truth below/above the interval: "
+                  f"{r_['misses_below']}/{r_['misses_above']})  MAE(median) {r_['median_abs_error']:.3f}  "
                   f"bias {r_['mean_error']:+.3f}  sd {r_['sd_estimate']:.3f}  width {r_['mean_width']:.3f}  "
                   f"{r_['median_seconds']:.2f} s/probe", flush=True)
     return rows

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import scipy.optimize
+import scipy.stats
 import torch
 
 __all__ = [
@@ -98,7 +99,7 @@ class ProbeResult:
             the fold's training samples, each scored by an inner probe that did not see it.
         n_eval: number of samples whose out-of-fold cross-entropy is pooled (all of them).
         ci_low, ci_high: ``confidence`` bootstrap interval of ``mi_normalized`` (cluster bootstrap
-            over groups, percentile method), clipped at 0 like the point estimate.
+            over groups, basic method, widened by the refits of step 6), clipped to ``[0, 1]``.
         mi_normalized_raw: ``(H(Y) - CE) / H(Y)`` before clipping (negative: the probe is worse than
             the label prior, i.e. no detectable information).
         clipped: whether the point estimate was clipped at 0.
@@ -161,13 +162,13 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
 
 
 class _Standardized:
-    """Features standardised with the mean and standard deviation of ``train`` rows (constant features
-    are only centred)."""
+    """Features standardised with the (``weights``-weighted) mean and standard deviation of ``train`` rows
+    (constant features are only centred)."""
 
-    def __init__(self, x: np.ndarray, train: np.ndarray):
+    def __init__(self, x: np.ndarray, train: np.ndarray, weights: np.ndarray | None = None):
         xt = x[train]
-        self.mean = xt.mean(axis=0)
-        self.std = xt.std(axis=0)
+        self.mean = np.average(xt, axis=0, weights=weights)
+        self.std = np.sqrt(np.average((xt - self.mean) ** 2, axis=0, weights=weights))
         self.std[self.std == 0.0] = 1.0
         self.train = (xt - self.mean) / self.std
 
@@ -313,6 +314,10 @@ def _cross_fit(
     solutions: dict = {}
 
     def fit(train: np.ndarray, lam: float, init: np.ndarray | None, what: str, key: tuple):
+        wt = None
+        if weights is not None:  # a bootstrap resample: its absent groups (weight 0) take no part
+            train = train[weights[train] > 0.0]
+            wt = weights[train]
         yt = y[train]
         if yt.min() == yt.max():
             raise ValueError(
@@ -320,10 +325,10 @@ def _cross_fit(
                 f"samples, seed={seed}) contain only {'unsafe' if yt[0] else 'safe'} samples; the probe is "
                 "undefined there. Use more trajectories containing both classes"
             )
-        std = _Standardized(x, train)
+        std = _Standardized(x, train, wt)
         if plan is not None:
             init = plan[1]
-        theta = _fit_logistic(std.train, yt, lam, max_iter, init, None if weights is None else weights[train])
+        theta = _fit_logistic(std.train, yt, lam, max_iter, init, wt)
         solutions[key] = (std, theta)
         return std, theta
 
@@ -373,6 +378,47 @@ def _cross_fit(
     return _CrossFit(nll, out_logits, temps, chosen, n_train, solutions)
 
 
+def _cluster_bootstrap(
+    x: np.ndarray, y: np.ndarray, g: np.ndarray, inverse: np.ndarray, n_groups: int, base: _CrossFit,
+    nll_bits: np.ndarray, folds: int, grid: tuple[float, ...], max_iter: int,
+    temperature_bounds: tuple[float, float], debias: bool, seed: int, n_boot: int, refits: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 6 of :func:`observability_probe`: ``(stat, paired, refitted)``.
+
+    ``stat [n_boot]``: the statistic ``1 - CE / H(Y)`` of every cluster-bootstrap resample with the probes
+    held fixed (``nan`` for a single-class resample); ``refitted``: the statistic of the whole cross-fitting
+    redone on the first ``refits`` resamples (those that allow it), ``paired``: their ``stat`` values.
+    """
+    s_cnt = np.bincount(inverse, minlength=n_groups).astype(np.float64)
+    s_pos = np.bincount(inverse, weights=y, minlength=n_groups)
+    draw = rng.integers(0, n_groups, size=(n_boot, n_groups))
+    cnt = s_cnt[draw].sum(axis=1)
+    h_b = _entropy_bits(s_pos[draw].sum(axis=1) / cnt)
+    s_nll = np.bincount(inverse, weights=nll_bits, minlength=n_groups)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a single-class resample: nan, dropped
+        stat = np.where(h_b > 0.0, 1.0 - s_nll[draw].sum(axis=1) / cnt / h_b, np.nan)
+    paired, refitted = [], []
+    if refits > 1:
+        c_mode = int(np.bincount(base.chosen).argmax())
+        plan = (c_mode, base.solutions[(base.chosen.index(c_mode), c_mode)][1])
+        for b in range(refits):
+            mult = np.bincount(draw[b], minlength=n_groups).astype(np.float64)
+            if not np.isfinite(stat[b]):
+                continue
+            rep_fold = _assign_folds(y, inverse, n_groups, folds, rng)[inverse]
+            try:
+                rep = _cross_fit(x, y, g, rep_fold, folds, grid, max_iter, temperature_bounds, debias, seed,
+                                 weights=mult[inverse], plan=plan)
+            except ValueError:  # a resample without one class in some training folds
+                continue
+            w_s = mult[inverse]
+            p_b = float(np.sum(w_s * y) / np.sum(w_s))
+            refitted.append(1.0 - float(np.sum(w_s * rep.nll) / np.sum(w_s)) / _LN2 / _binary_entropy_bits(p_b))
+            paired.append(stat[b])
+    return stat, np.asarray(paired), np.asarray(refitted)
+
+
 def observability_probe(
     embeddings: Any,
     labels: Any,
@@ -418,14 +464,22 @@ def observability_probe(
     6. Interval: cluster bootstrap over groups. A resample draws ``G`` groups with replacement; its
        statistic ``1 - CE / H(Y)`` is recomputed from per-group sums of the out-of-fold NLL, of the
        sample counts and of the unsafe counts (``H(Y)`` of the resample's own label frequency),
-       vectorised over ``n_boot`` resamples with the probes held fixed; percentile interval. Holding
-       the probes fixed misses the variance of the fits themselves (which trajectories trained them,
-       the fold assignment, the fitted temperatures), measured on known-MI data to be of the same
-       order at these sizes, and it is correlated with the evaluation noise. Hence, on the first
-       ``refits`` resamples, the whole cross-fitting is redone (new fold assignment, weights = group
-       multiplicities, the most often chosen penalty, warm starts), and the interval is widened around
-       the point estimate by ``sqrt(var(refitted) / var(fixed))`` over these paired resamples (never
-       narrowed). ``refits=0`` gives the fixed-probe interval only.
+       vectorised over ``n_boot`` resamples with the probes held fixed. The interval is the *basic*
+       bootstrap one, ``[2 raw - q_hi, 2 raw - q_lo]`` with ``q`` the quantiles of the resampled
+       statistic: the law of ``stat* - raw`` stands for that of ``raw - truth``. The statistic is a
+       ratio of sums of per-trajectory losses whose skew (a few trajectories with rare unsafe
+       stretches carry large losses: a long lower tail) is that of the estimator itself, not of a
+       transformation, so the interval's long arm must point the other way (to the truth above a low
+       estimate); the percentile interval ``[q_lo, q_hi]`` points it the wrong way, and at low MI its
+       misses fall above it (``benchmarks/bench_probe.py``). Holding the probes fixed misses the
+       variance of the fits themselves (which trajectories trained them, the fold assignment, the
+       fitted temperatures), of the same order at these sizes and correlated with the evaluation
+       noise. Hence, on the first ``refits`` resamples, the whole cross-fitting is redone (new fold
+       assignment, weights = group multiplicities, a resample's absent trajectories left out of every
+       fit and standardisation, the most often chosen penalty, warm starts), and both arms are widened
+       by ``sqrt(var(refitted) / var(fixed))`` over these paired resamples (never narrowed), times
+       ``t_{R-1} / z`` (Student-t over normal quantile at the interval's level) because that ratio is
+       itself estimated from ``R`` resamples. ``refits=0`` gives the fixed-probe interval only.
     7. ``H(Y)`` and ``CE`` are means over the same (all) samples, so the label-prior baseline is 0;
        the point estimate and the interval are clipped to ``[0, 1]`` (``clipped`` says whether the
        point estimate was): a negative bound means "no detectable information", not negative MI.
@@ -468,7 +522,7 @@ def observability_probe(
     if not 0 <= refits <= n_boot:
         raise ValueError(f"refits must lie in [0, n_boot]; got {refits}")
     if n_boot < 100:
-        raise ValueError(f"n_boot must be >= 100 for a percentile interval; got {n_boot}")
+        raise ValueError(f"n_boot must be >= 100 for a bootstrap interval; got {n_boot}")
     uniq, inverse = np.unique(g, return_inverse=True)
     inverse = inverse.reshape(-1)
     n_groups = len(uniq)
@@ -487,44 +541,19 @@ def observability_probe(
     h_bits = _binary_entropy_bits(float(y.mean()))
     raw = (h_bits - ce_bits) / h_bits
 
-    # step 5: cluster bootstrap over groups on per-group sums, probes fixed
-    s_cnt = np.bincount(inverse, minlength=n_groups).astype(np.float64)
-    s_pos = np.bincount(inverse, weights=y, minlength=n_groups)
-
-    def statistic(s_nll: np.ndarray, draw: np.ndarray) -> np.ndarray:
-        cnt = s_cnt[draw].sum(axis=1)
-        h_b = _entropy_bits(s_pos[draw].sum(axis=1) / cnt)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a single-class resample: nan, dropped
-            return np.where(h_b > 0.0, 1.0 - s_nll[draw].sum(axis=1) / cnt / h_b, np.nan)
-
-    draw = rng.integers(0, n_groups, size=(n_boot, n_groups))
-    stat = statistic(np.bincount(inverse, weights=nll_bits, minlength=n_groups), draw)
+    stat, paired, refitted = _cluster_bootstrap(
+        x, y, g, inverse, n_groups, base, nll_bits, folds, grid, max_iter, temperature_bounds, debias, seed,
+        n_boot, refits, rng)
     alpha = 0.5 * (1.0 - confidence)
     lo, hi = (float(v) for v in np.nanquantile(stat, [alpha, 1.0 - alpha]))
-
-    # step 6: the whole procedure refitted on the first `refits` resamples -> widening factor
     widen = 1.0
-    if refits > 1:
-        paired, refitted = [], []
-        c_mode = int(np.bincount(base.chosen).argmax())
-        plan = (c_mode, base.solutions[(base.chosen.index(c_mode), c_mode)][1])
-        for b in range(refits):
-            mult = np.bincount(draw[b], minlength=n_groups).astype(np.float64)
-            if not np.isfinite(stat[b]):
-                continue
-            rep_fold = _assign_folds(y, inverse, n_groups, folds, rng)[inverse]
-            try:
-                rep = _cross_fit(x, y, g, rep_fold, folds, grid, max_iter, temperature_bounds, debias, seed,
-                                 weights=mult[inverse], plan=plan)
-            except ValueError:  # a resample without one class in some training folds
-                continue
-            w_s = mult[inverse]
-            p_b = float(np.sum(w_s * y) / np.sum(w_s))
-            refitted.append(1.0 - float(np.sum(w_s * rep.nll) / np.sum(w_s)) / _LN2 / _binary_entropy_bits(p_b))
-            paired.append(stat[b])
-        if len(refitted) > 1 and np.var(paired) > 0.0:
-            widen = max(1.0, math.sqrt(float(np.var(refitted, ddof=1) / np.var(paired, ddof=1))))
-        lo, hi = raw - widen * (raw - lo), raw + widen * (hi - raw)
+    if len(refitted) > 1 and np.var(paired) > 0.0:
+        ratio = math.sqrt(float(np.var(refitted, ddof=1) / np.var(paired, ddof=1)))
+        # the ratio comes from len(refitted) resamples: Student-t instead of normal quantiles for its noise
+        dof = len(refitted) - 1
+        widen = max(1.0, ratio) * float(scipy.stats.t.ppf(1.0 - alpha, dof) / scipy.stats.norm.ppf(1.0 - alpha))
+    # basic bootstrap interval (the bootstrap law of stat - raw stands for that of raw - truth), widened
+    lo, hi = raw - widen * (hi - raw), raw + widen * (raw - lo)
 
     out_logits, temps, n_train = base.logits, base.temperatures, base.n_train
     chosen = [grid[c] for c in base.chosen]

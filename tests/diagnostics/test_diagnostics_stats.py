@@ -3,6 +3,7 @@ observability (mutual-information) probe and the plot helpers."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import FrozenInstanceError
 
@@ -21,6 +22,7 @@ from lerobot_safety.diagnostics import (
     safety_confusion,
     wilson_interval,
 )
+from lerobot_safety.diagnostics import stats as stats_mod
 from lerobot_safety.diagnostics.stats import L2_GRID
 from lerobot_safety.diagnostics.synthetic import gaussian_normalized_mi, grouped_gaussian_data
 
@@ -103,7 +105,7 @@ def test_wilson_properties():
             prev_low, prev_high = corrected
     # more data at the same proportion -> a narrower interval
     widths = [np.subtract(*wilson_interval(n // 4, n)[::-1]) for n in (8, 40, 200, 1000)]
-    assert all(a > b for a, b in zip(widths, widths[1:]))
+    assert all(a > b for a, b in itertools.pairwise(widths))
 
 
 def test_wilson_accepts_numpy_integers():
@@ -289,17 +291,68 @@ def test_synthetic_truth_matches_quadrature_and_the_bayes_probe():
 @pytest.mark.parametrize("level", [0.1, 0.3, 0.6, 0.9])
 def test_probe_interval_covers_known_mi_at_study_sizes(level):
     """A small version of ``benchmarks/bench_probe.py`` (50 repetitions, several dimensions): 110
-    trajectories of 50 correlated frames (the studies' held-out sizes), 32-dimensional embeddings.
-    Three data sets per level: at least two intervals cover the truth, median |error| <= 0.05."""
+    trajectories of 25 correlated frames (the studies probe every 2nd-4th frame of their held-out
+    trajectories), 32-dimensional embeddings. Three data sets per level: at least two intervals cover the
+    truth, median |error| <= 0.05."""
     errors, covered = [], []
     for rep in range(3):
-        data = grouped_gaussian_data(level, frames=50, dim=32, seed=1000 * rep)
+        data = grouped_gaussian_data(level, frames=25, dim=32, seed=1000 * rep)
         res = observability_probe(data.embeddings, data.labels, data.groups, seed=rep)
         errors.append(res.mi_normalized - data.true_normalized_mi)
         covered.append(res.ci_low <= data.true_normalized_mi <= res.ci_high)
     assert max(abs(e) for e in errors) < 0.1, errors
     assert np.median(np.abs(errors)) <= 0.05
     assert sum(covered) >= 2, (errors, covered)
+
+
+def test_probe_bootstrap_weights_equal_duplicated_trajectories():
+    """A refit on a cluster-bootstrap resample (weights = group multiplicities, step 6) must equal the plain
+    cross-fitting of the resample written out: every drawn trajectory repeated as often as it was drawn,
+    the absent ones removed (same folds per trajectory, same penalty plan)."""
+    rng = np.random.default_rng(21)
+    n_groups, per_group = 30, 8
+    groups = _grouped(n_groups, per_group)
+    y = (rng.random(n_groups * per_group) < 0.4).astype(np.float64)
+    x = rng.normal(size=(n_groups * per_group, 3)) + 1.5 * y[:, None]
+    fold_of_group = np.arange(n_groups) % 5
+    mult = np.bincount(rng.integers(0, n_groups, size=n_groups), minlength=n_groups).astype(np.float64)
+    plan = (0, np.zeros(4))
+    args = (5, (0.1,), 500, (0.25, 100.0), True, 0)
+    weighted = stats_mod._cross_fit(x, y, groups, fold_of_group[groups], *args, weights=mult[groups], plan=plan)
+    rows = np.concatenate([np.flatnonzero(groups == g) for g in range(n_groups) for _ in range(int(mult[g]))])
+    copies = stats_mod._cross_fit(x[rows], y[rows], groups[rows], fold_of_group[groups[rows]], *args, plan=plan)
+    assert weighted.temperatures == pytest.approx(copies.temperatures, rel=1e-4)
+    w = mult[groups]
+    assert np.sum(w * weighted.nll) == pytest.approx(np.sum(copies.nll), rel=1e-5)
+    # and per sample: a copy of a drawn sample has the loss of its weighted original
+    src = {int(r): i for i, r in enumerate(rows)}
+    assert np.allclose(weighted.nll[list(src)], copies.nll[list(src.values())], rtol=1e-4, atol=1e-6)
+
+
+def test_probe_interval_is_the_basic_bootstrap_interval_without_refits():
+    """With ``refits=0`` the interval is ``[2 raw - q_hi, 2 raw - q_lo]`` of the fixed-probe cluster bootstrap
+    (recomputed here from the same folds and draws): its long arm is opposite the bootstrap law's long tail."""
+    rng = np.random.default_rng(8)
+    n_groups, per_group = 60, 15
+    groups = _grouped(n_groups, per_group)
+    # a few trajectories with a rare, badly predicted unsafe stretch skew the per-trajectory losses
+    y = np.zeros(n_groups * per_group, dtype=bool)
+    y[rng.random(n_groups * per_group) < 0.25] = True
+    x = rng.normal(size=(len(y), 4)) + 1.2 * y[:, None]
+    res = observability_probe(x, y, groups, seed=3, refits=0, n_boot=4000)
+    # the same folds and bootstrap draws as the probe (seeded generator, same order of use)
+    gen = np.random.default_rng(3)
+    yf = y.astype(np.float64)
+    fold = stats_mod._assign_folds(yf, groups, n_groups, 5, gen)[groups]
+    base = stats_mod._cross_fit(x, yf, groups, fold, 5, L2_GRID, 500, (0.25, 100.0), True, 3)
+    draw = gen.integers(0, n_groups, size=(4000, n_groups))
+    per_group_nll = np.bincount(groups, weights=base.nll / math.log(2.0))
+    cnt, pos = np.full(n_groups, per_group)[draw].sum(1), np.bincount(groups, weights=yf)[draw].sum(1)
+    p = pos / cnt
+    stat = 1.0 - per_group_nll[draw].sum(1) / cnt / -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
+    q_lo, q_hi = np.quantile(stat, [0.025, 0.975])
+    raw = res.mi_normalized_raw
+    assert (res.ci_low, res.ci_high) == pytest.approx((2 * raw - q_hi, 2 * raw - q_lo), abs=1e-9)
 
 
 def test_probe_result_fields_split_sizes_and_determinism():
