@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -151,7 +152,7 @@ def observability_table(
         if not per_seed:
             raise ValueError(f"observability probe of {name!r} failed for every seed: {last_err}")
         row: dict[str, Any] = {"modality": name, "dim": int(emb.shape[1]), "n": int(emb.shape[0]),
-                               "n_trajectories": int(len(np.unique(groups))),
+                               "n_trajectories": len(np.unique(groups)),
                                "unsafe_fraction": float(np.mean(labels))}
         for key in _PROBE_FIELDS:
             vals = np.array([r[key] for r in per_seed], dtype=np.float64)
@@ -221,6 +222,14 @@ def _plot_observability(tables: Mapping[str, Sequence[Mapping[str, Any]]], path:
     return path
 
 
+def _every_kth_frame(frames: SafetyFrames, k: int) -> SafetyFrames:
+    """The frames with ``frame_index % k == 0`` (every per-frame array of ``frames`` subsampled alike)."""
+    keep = frames.frame_index % k == 0
+    updates = {f.name: getattr(frames, f.name)[keep] for f in dataclasses.fields(frames)
+               if isinstance(getattr(frames, f.name), np.ndarray)}
+    return dataclasses.replace(frames, **updates, images={m: v[keep] for m, v in frames.images.items()})
+
+
 def diagnose_observability(
     dataset: Any,
     out_dir: str | Path,
@@ -238,6 +247,7 @@ def diagnose_observability(
     device: str = "cpu",
     batch_size: int = 256,
     progress: bool = True,
+    frame_stride: int = 1,
 ) -> dict[str, Any]:
     """Observability table of a world model's encoder branches (or of the raw signals).
 
@@ -246,9 +256,14 @@ def diagnose_observability(
     ``splits_file``). Without: raw-signal embeddings (:func:`raw_signal_embeddings` with ``raw_features``) of
     ``modalities`` (default: every recorded one) on all (or the selected) trajectories.
 
+    ``frame_stride = k`` keeps the frames with ``frame_index % k == 0`` of every trajectory: neighbouring frames
+    are strongly correlated, so the probe's interval hardly widens while its cost drops about ``k``-fold.
+
     Writes ``observability.json``, ``observability.md`` and ``observability.png`` to ``out_dir`` and
     returns the JSON content.
     """
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1; got {frame_stride}")
     out = Path(out_dir)
     ds = open_dataset(dataset, repo_id)
     wm = as_world_model(world_model, device) if world_model is not None else None
@@ -274,6 +289,8 @@ def diagnose_observability(
         mods = list(modalities) if modalities is not None else recorded_modalities(ds.meta.features)
         load_mods = mods
     frames = load_safety_frames(ds, episodes=chosen, modalities=load_mods, progress=progress)
+    if frame_stride > 1:
+        frames = _every_kth_frame(frames, frame_stride)
     if wm is not None:
         emb = encoder_embeddings(wm, frames, batch_size=batch_size, progress=progress)
         if modalities is not None:  # a subset of the model's modalities (their concatenation only if all)
@@ -297,12 +314,14 @@ def diagnose_observability(
         "n_frames": len(frames),
         "unsafe_fraction": float(frames.unsafe.mean()),
         "seeds": [int(s) for s in seeds],
+        "frame_stride": frame_stride,
         "raw_size": raw_size if wm is None else None,
         "raw_features": raw_features if wm is None else None,
         "l2": l2,
         "rows": rows,
     }
-    title = f"Observability ({source_name}; {len(chosen)} trajectories, {len(frames)} frames)"
+    every = f", 1 in {frame_stride} of each trajectory" if frame_stride > 1 else ""
+    title = f"Observability ({source_name}; {len(chosen)} trajectories, {len(frames)} frames{every})"
     write_json(result, out / "observability.json")
     (out / "observability.md").write_text(
         observability_markdown(rows, title)

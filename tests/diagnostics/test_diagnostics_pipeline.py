@@ -490,3 +490,19 @@ def test_rollout_checkpoint_cli(small_dataset, tmp_path):
     with pytest.raises(ValueError, match="once or twice"):
         run_cli(["diagnose", "rollout", "--dataset", str(small_dataset), "--out", str(out),
                  "--world-model", str(ckpt), "--world-model", str(ckpt), "--world-model", str(ckpt)])
+
+
+def test_observability_frame_stride_keeps_every_kth_frame_of_each_trajectory():
+    from lerobot_safety.diagnostics.observability import _every_kth_frame
+
+    # two trajectories of 5 and 3 frames; every per-frame array must be subsampled alike
+    ep = np.array([4, 4, 4, 4, 4, 9, 9, 9])
+    fi = np.array([0, 1, 2, 3, 4, 0, 1, 2])
+    frames = SafetyFrames(episode_index=ep, frame_index=fi, unsafe=fi == 2, action=np.arange(16.0).reshape(8, 2),
+                          state=None, images={"rgb": np.arange(8, dtype=np.uint8).reshape(8, 1, 1, 1)})
+    sub = _every_kth_frame(frames, 2)
+    assert sub.episode_index.tolist() == [4, 4, 4, 9, 9] and sub.frame_index.tolist() == [0, 2, 4, 0, 2]
+    assert sub.unsafe.tolist() == [False, True, False, False, True]
+    assert sub.action[:, 0].tolist() == [0.0, 4.0, 8.0, 10.0, 14.0]
+    assert sub.images["rgb"].reshape(-1).tolist() == [0, 2, 4, 5, 7] and sub.state is None
+    assert len(_every_kth_frame(frames, 1)) == 8

@@ -3,13 +3,16 @@
 Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stages`):
 
 1. ``dataset``: paper-style data (uniform initial states, uniformly random controls), plus the
-   trajectory split (world-model training vs held-out episodes) saved with the run;
+   trajectory split (world-model training vs held-out episodes) saved with the run, and (profile field
+   ``diagnostics_episodes``) a separate diagnostics-only dataset recorded with its own seed, named in the
+   splits file and never trained on;
 2. ``wm_rgb`` / ``wm_mm`` / ``wm_rgb_mm``: the three RSSM world models, trained by the stock
    ``lerobot-train`` with the held-out episodes excluded from their loss;
 3. ``hj_rgb`` / ``hj_mm`` / ``hj_rgb_mm``: the latent HJ filters, trained by ``lerobot-train`` in each
    frozen world model's imagination;
-4. ``diagnostics``: observation-signal table (raw RGB / IR / RGB+IR), encoder observability per world
-   model, latent-state and 16-step open-loop tables (MM vs RGB), on held-out trajectories only;
+4. ``diagnostics``: observation-signal table (raw RGB / IR / RGB+IR) and encoder observability per world
+   model on the diagnostics-only trajectories (every ``probe_frame_stride``-th frame; without them on the
+   held-out split), latent-state and 16-step open-loop tables (MM vs RGB) on the held-out trajectories;
 5. ``closed_loop``: each filter (least-restrictive, around the "stay" nominal) from the standard start,
    all on the same seeds: escape / violation / intervention rates with Wilson intervals;
 6. ``mps``: demonstrations of the "park on the hot plate" nominal, a diffusion policy trained on them by
@@ -32,6 +35,7 @@ from lerobot_safety.reproduce.train import train_into
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 VARIANTS = ("rgb", "mm", "rgb_mm")
+DIAGNOSTICS_SEED_OFFSET = 30_000  # seed of the diagnostics-only episodes: distinct from every other recording
 VARIANT_NAMES = {"rgb": "RGB", "mm": "MM", "rgb_mm": "RGB-MM"}  # RGB-only, RGB+IR, RGB in + IR reconstructed
 
 
@@ -52,6 +56,11 @@ class Profile:
     # Fold assignments of the cross-fitted observability probe; every held-out trajectory is scored once per
     # seed and the first seed's refits give the interval, so one seed already uses all the data.
     probe_seeds: int = 1
+    # Extra episodes recorded with their own seed for the observability probe only (never trained on); 0:
+    # the probe uses the held-out split. Its interval narrows like 1/sqrt(trajectories).
+    diagnostics_episodes: int = 660
+    # The probe keeps every k-th frame of a trajectory (neighbouring frames carry nearly the same information).
+    probe_frame_stride: int = 4
     rollout_max_windows: int = 2000
     demo_episodes: int = 40
     nominal_steps: int = 600
@@ -72,6 +81,7 @@ PROFILES: dict[str, Profile] = {
     "cpu": Profile(name="cpu"),
     "paper": Profile(
         name="paper", image_size=128, episodes=4000, heldout_fraction=0.2, wm_profile="paper", wm_steps=20000,
+        diagnostics_episodes=0, probe_frame_stride=1,
         hj_steps=600000, closed_loop_episodes=100, probe_seeds=10, rollout_max_windows=20000, demo_episodes=500,
         nominal_steps=100000, calibration_episodes=50, heldout_calibration_episodes=100, shield_eval_episodes=100,
         batch_size=10,
@@ -79,6 +89,7 @@ PROFILES: dict[str, Profile] = {
     # A few minutes on 2 cores: used by the test suite to exercise every stage.
     "tiny": Profile(
         name="tiny", image_size=16, episodes=60, heldout_fraction=0.5, wm_steps=40, hj_steps=30,
+        diagnostics_episodes=30, probe_frame_stride=2,
         closed_loop_episodes=2, episode_length=40, rollout_max_windows=200, demo_episodes=6, nominal_steps=20,
         calibration_alpha=0.5, calibration_episodes=2, heldout_calibration_episodes=2, shield_eval_episodes=2,
         batch_size=2,
@@ -148,10 +159,19 @@ class ThermalUnicycleStudy(PipelineStudy):
                               progress=self.progress)
         splits = split_episodes(range(p.episodes), {"train": 1 - p.heldout_fraction, "heldout": p.heldout_fraction},
                                 seed=self.seed)
-        save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset")
+        extra: dict[str, Any] = {}
+        if p.diagnostics_episodes > 0:  # a separate dataset: the world models' training data stays as it was
+            seed = self.seed + DIAGNOSTICS_SEED_OFFSET
+            record_dataset(episodes=p.diagnostics_episodes, root=tmp / "diagnostics_dataset", seed=seed,
+                           image_size=p.image_size, progress=self.progress)
+            extra["diagnostics"] = {"dataset": "diagnostics_dataset", "seed": seed,
+                                    "episodes": list(range(p.diagnostics_episodes))}
+        save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset", **extra)
         s = summarize_dataset(root)
         summary = (f"{s['episodes']} episodes, {s['frames']} frames, {100 * s['unsafe_frame_fraction']:.1f}% unsafe; "
                    f"{len(splits['train'])} train / {len(splits['heldout'])} held-out episodes")
+        if extra:
+            summary += f"; {p.diagnostics_episodes} diagnostics-only episodes (seed {extra['diagnostics']['seed']})"
         return summary, {"summary": s}
 
     def stage_world_model(self, variant: str):
@@ -192,10 +212,16 @@ class ThermalUnicycleStudy(PipelineStudy):
         dataset = self.path("dataset", "dataset")
         splits = str(self.path("dataset", "splits.json"))
         common = {"splits_file": splits, "split": "heldout", "device": self.device, "progress": self.progress}
-        seeds = tuple(range(p.probe_seeds))
-        raw = diagnose_observability(dataset, tmp / "observability_raw", None, seeds=seeds, **common)
+        # the probe: on the diagnostics-only episodes when the run recorded them, else on the held-out split
+        probe_data = dataset, dict(common)
+        diag = _json(self.path("dataset", "splits.json")).get("diagnostics")
+        if diag is not None:
+            probe_data = self.path("dataset", diag["dataset"]), {"episodes": diag["episodes"], "device": self.device,
+                                                                  "progress": self.progress}
+        probe = {"seeds": tuple(range(p.probe_seeds)), "frame_stride": p.probe_frame_stride, **probe_data[1]}
+        raw = diagnose_observability(probe_data[0], tmp / "observability_raw", None, **probe)
         wms = {v: load_world_model(self.path(f"wm_{v}", "model"), self.device, name=VARIANT_NAMES[v]) for v in VARIANTS}
-        encoders = {v: diagnose_observability(dataset, tmp / f"observability_{v}", wms[v], seeds=seeds, **common)
+        encoders = {v: diagnose_observability(probe_data[0], tmp / f"observability_{v}", wms[v], **probe)
                     for v in VARIANTS}
         rollout = diagnose_rollout(dataset, [wms["mm"], wms["rgb"]],
                                    tmp / "rollout", history=3, horizon=16, latent_history=5,
