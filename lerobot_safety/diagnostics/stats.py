@@ -84,9 +84,11 @@ class ProbeResult:
     """Result of :func:`observability_probe` (K-fold cross-fitting by group, pooled over all samples).
 
     Attributes:
-        mi_normalized: ``max(0, mi_normalized_raw)``, the fraction of the label entropy explained.
-        mi_bits: ``max(0, H(Y) - CE)``, the Barber-Agakov lower bound on ``I(Y; X)`` in bits, clipped
-            at the label-prior baseline (a probe that ignores ``X`` attains 0).
+        mi_normalized: ``mi_normalized_raw`` clipped to ``[0, 1]``, the fraction of the label entropy
+            explained.
+        mi_bits: ``H(Y) - CE`` clipped to ``[0, H(Y)]``, the Barber-Agakov lower bound on ``I(Y; X)`` in
+            bits: at least the label-prior baseline (a probe that ignores ``X`` attains 0), at most
+            ``H(Y)`` (the bias correction of step 5 can overshoot on very few trajectories).
         label_entropy_bits: ``H(Y)`` in bits of the label frequencies of all (pooled) samples.
         accuracy: fraction of samples classified correctly by their out-of-fold probe (threshold 0.5).
         balanced_accuracy: mean of the out-of-fold recalls on unsafe and on safe samples.
@@ -102,7 +104,7 @@ class ProbeResult:
             over groups, basic method, widened by the refits of step 6), clipped to ``[0, 1]``.
         mi_normalized_raw: ``(H(Y) - CE) / H(Y)`` before clipping (negative: the probe is worse than
             the label prior, i.e. no detectable information).
-        clipped: whether the point estimate was clipped at 0.
+        clipped: whether the point estimate was clipped (below 0 or, rarely, above 1).
         n_groups: number of distinct groups (trajectories).
         folds: number of cross-fitting folds ``K``.
         l2: the penalties chosen by the inner cross-validation, one per fold.
@@ -562,8 +564,8 @@ def observability_probe(
     recall_unsafe = float(np.mean(pred[truth]))
     recall_safe = float(np.mean(~pred[~truth]))
     return ProbeResult(
-        mi_normalized=max(0.0, raw),
-        mi_bits=max(0.0, h_bits - ce_bits),
+        mi_normalized=min(1.0, max(0.0, raw)),
+        mi_bits=min(h_bits, max(0.0, h_bits - ce_bits)),
         label_entropy_bits=h_bits,
         accuracy=float(np.mean(pred == truth)),
         balanced_accuracy=0.5 * (recall_unsafe + recall_safe),
@@ -575,7 +577,7 @@ def observability_probe(
         ci_low=min(1.0, max(0.0, lo)),
         ci_high=min(1.0, max(0.0, hi)),
         mi_normalized_raw=raw,
-        clipped=raw < 0.0,
+        clipped=not 0.0 <= raw <= 1.0,
         n_groups=n_groups,
         folds=folds,
         l2=tuple(chosen),

@@ -244,7 +244,10 @@ def test_probe_deterministic_label_is_fully_observable():
     x[:, 0] = np.where(y, 1.0, -1.0) * (2.0 + rng.exponential(size=n))  # margin of 4 around 0
     assert np.array_equal(x[:, 0] > 0, y)
     res = observability_probe(x, y.astype(np.int64), _grouped(n_groups, per_group), refits=4)
-    assert res.mi_normalized > 0.9 and res.ci_high > 0.9 and not res.clipped
+    assert res.mi_normalized > 0.9 and res.ci_high > 0.9
+    # never above the label entropy, even where the bias correction overshoots (then flagged)
+    assert res.mi_normalized <= 1.0 and res.mi_bits <= res.label_entropy_bits
+    assert res.clipped == (res.mi_normalized_raw > 1.0)
     assert res.accuracy == 1.0 and res.balanced_accuracy == 1.0
     assert res.cross_entropy_bits < 0.1 * res.label_entropy_bits
 
@@ -397,6 +400,18 @@ def test_probe_error_single_class():
     x = np.random.default_rng(0).normal(size=(200, 3))
     with pytest.raises(ValueError, match="only one class"):
         observability_probe(x, np.zeros(200), _grouped(20, 10))
+
+
+def test_probe_point_estimate_never_exceeds_the_label_entropy():
+    # 12 short trajectories, classes separated by 6 sd: the bias correction of the nearly perfect probe can
+    # push H(Y) - CE above H(Y); I(Y; X) <= H(Y) bounds the reported value (and the clip is flagged)
+    rng = np.random.default_rng(1)
+    y = rng.random(120) < 0.3
+    x = rng.normal(size=(120, 2))
+    x[:, 0] += 6.0 * y
+    res = observability_probe(x, y, _grouped(12, 10), refits=3, n_boot=200)
+    assert res.mi_normalized_raw > 1.0 and res.clipped
+    assert res.mi_normalized == 1.0 and res.mi_bits == res.label_entropy_bits and res.ci_high <= 1.0
 
 
 def test_probe_constant_label_trajectories_pool_over_folds():
