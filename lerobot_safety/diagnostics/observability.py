@@ -327,8 +327,9 @@ def diagnose_observability(
         observability_markdown(rows, title)
         + f"\nEpisodes: {source}. I/H(Y): Barber-Agakov lower bound of the normalised mutual information of a "
           f"temperature-scaled linear probe, 5-fold cross-fitting by trajectory (penalty and temperature chosen "
-          f"inside the training folds), pooled over all trajectories, clipped at the label-prior baseline 0 "
-          f"(* in the CI column: clipped); 95% CI: cluster bootstrap over trajectories; over seeds {list(seeds)} of "
+          f"inside the training folds), pooled over all trajectories, clipped to [0, 1] "
+          f"(0: the label-prior baseline; * in the CI column: clipped); 95% CI: basic cluster bootstrap over "
+          f"trajectories, widened for the probes' own refit variance; over seeds {list(seeds)} of "
           f"the fold assignment (seeds with single-class training folds are skipped, see the JSON).\n"
     )
     _plot_observability({source_name: rows}, out / "observability.png", title)

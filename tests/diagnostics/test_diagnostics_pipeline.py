@@ -238,7 +238,8 @@ def test_diagnose_observability_raw_cli_outputs_consistent(small_dataset, tmp_pa
             assert math.isclose(s["mi_normalized"] * s["label_entropy_bits"], s["mi_bits"], rel_tol=1e-9, abs_tol=1e-12)
             assert 0.0 <= s["accuracy"] <= 1.0 and 0.0 <= s["balanced_accuracy"] <= 1.0
             assert s["n_eval"] == r["n"] and s["n_train"] < r["n"]
-            assert s["mi_normalized"] == max(0.0, s["mi_normalized_raw"]) and s["clipped"] == (s["mi_normalized_raw"] < 0)
+            raw = s["mi_normalized_raw"]
+            assert s["mi_normalized"] == min(1.0, max(0.0, raw)) and s["clipped"] == (not 0.0 <= raw <= 1.0)
         line = next(ln for ln in md.splitlines() if ln.startswith(f"| {r['modality']} |"))
         assert f"| {r['mi_normalized_median']:.3f} |" in line
         assert f"| [{r['ci_low']:.3f}, {r['ci_high']:.3f}]" in line and r["ci_seed"] == 0
