@@ -238,7 +238,8 @@ def test_diagnose_observability_raw_cli_outputs_consistent(small_dataset, tmp_pa
             assert math.isclose(s["mi_normalized"] * s["label_entropy_bits"], s["mi_bits"], rel_tol=1e-9, abs_tol=1e-12)
             assert 0.0 <= s["accuracy"] <= 1.0 and 0.0 <= s["balanced_accuracy"] <= 1.0
             assert s["n_eval"] == r["n"] and s["n_train"] < r["n"]
-            assert s["mi_normalized"] == max(0.0, s["mi_normalized_raw"]) and s["clipped"] == (s["mi_normalized_raw"] < 0)
+            raw = s["mi_normalized_raw"]
+            assert s["mi_normalized"] == min(1.0, max(0.0, raw)) and s["clipped"] == (not 0.0 <= raw <= 1.0)
         line = next(ln for ln in md.splitlines() if ln.startswith(f"| {r['modality']} |"))
         assert f"| {r['mi_normalized_median']:.3f} |" in line
         assert f"| [{r['ci_low']:.3f}, {r['ci_high']:.3f}]" in line and r["ci_seed"] == 0
@@ -490,3 +491,19 @@ def test_rollout_checkpoint_cli(small_dataset, tmp_path):
     with pytest.raises(ValueError, match="once or twice"):
         run_cli(["diagnose", "rollout", "--dataset", str(small_dataset), "--out", str(out),
                  "--world-model", str(ckpt), "--world-model", str(ckpt), "--world-model", str(ckpt)])
+
+
+def test_observability_frame_stride_keeps_every_kth_frame_of_each_trajectory():
+    from lerobot_safety.diagnostics.observability import _every_kth_frame
+
+    # two trajectories of 5 and 3 frames; every per-frame array must be subsampled alike
+    ep = np.array([4, 4, 4, 4, 4, 9, 9, 9])
+    fi = np.array([0, 1, 2, 3, 4, 0, 1, 2])
+    frames = SafetyFrames(episode_index=ep, frame_index=fi, unsafe=fi == 2, action=np.arange(16.0).reshape(8, 2),
+                          state=None, images={"rgb": np.arange(8, dtype=np.uint8).reshape(8, 1, 1, 1)})
+    sub = _every_kth_frame(frames, 2)
+    assert sub.episode_index.tolist() == [4, 4, 4, 9, 9] and sub.frame_index.tolist() == [0, 2, 4, 0, 2]
+    assert sub.unsafe.tolist() == [False, True, False, False, True]
+    assert sub.action[:, 0].tolist() == [0.0, 4.0, 8.0, 10.0, 14.0]
+    assert sub.images["rgb"].reshape(-1).tolist() == [0, 2, 4, 5, 7] and sub.state is None
+    assert len(_every_kth_frame(frames, 1)) == 8
