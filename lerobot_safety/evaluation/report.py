@@ -24,6 +24,9 @@ the env's ``safety.quantity``):
 * **q at first intervention**: ``status[t][q]`` for the first ``t`` whose decision intervened
   (the value the policy saw the consequences of when it decided to intervene).
 
+``stop_on`` (a status key, e.g. ``"lifted"``) ends every episode's record after the first action whose status
+reports it (:meth:`EpisodeRecord.stopped_on`): a trial that ends with a lift, whatever the policy did after.
+
 Intervals: :func:`lerobot_safety.diagnostics.wilson_interval` (95%, continuity-corrected, Newcombe 1998).
 A policy that records no ``last_decision`` (a plain nominal) has no intervention rates (``null``).
 :func:`compare_policies` evaluates several policies on the same seeds and writes one comparison table.
@@ -56,6 +59,7 @@ __all__ = [
     "format_report_markdown",
     "rate_names",
     "summarize_records",
+    "value_stats",
 ]
 
 COMMON_RATES = {
@@ -143,6 +147,7 @@ def summarize_records(records: Sequence[EpisodeRecord], spec: EnvSpec) -> dict[s
         rates["intervention_episodes"] = Rate.of(sum(e["n_interventions"] > 0 for e in episodes), n)
     else:
         rates["intervention_steps"] = rates["intervention_episodes"] = None
+    firsts = [e[q_first] for e in episodes if e[q_first] is not None]
     return {
         "episodes": n,
         "steps": steps,
@@ -150,9 +155,19 @@ def summarize_records(records: Sequence[EpisodeRecord], spec: EnvSpec) -> dict[s
         "safety_quantity": spec.safety.quantity,
         "safety_threshold": spec.safety.threshold,
         "rates": {k: (asdict(v) if v is not None else None) for k, v in rates.items()},
-        q_first: [e[q_first] for e in episodes if e[q_first] is not None],
+        q_first: firsts,
+        f"{q_first}_stats": value_stats(firsts),
         "episode_records": episodes,
     }
+
+
+def value_stats(values: Sequence[float]) -> dict[str, float | int | None]:
+    """``n``, mean, standard deviation (population, ``ddof=0``), min and max of ``values`` (``None`` if empty)."""
+    if not values:
+        return {"n": 0, "mean": None, "std": None, "min": None, "max": None}
+    v = np.asarray(values, dtype=np.float64)
+    return {"n": int(v.size), "mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()),
+            "max": float(v.max())}
 
 
 def _first_values(report: Mapping[str, Any]) -> list[float]:
@@ -172,8 +187,9 @@ def format_report_markdown(report: Mapping[str, Any]) -> str:
         "",
         f"- policy: `{report.get('policy_path')}` ({report.get('policy_type')})",
         f"- env: `{report.get('env_type')}` {json.dumps(report.get('env', {}), sort_keys=True)}",
-        f"- episodes: {report['episodes']} (seeds {report['seeds'][0]}..{report['seeds'][-1]}), "
-        f"actions: {report['steps']}, wall time: {report.get('wall_time_s', float('nan')):.1f} s",
+        (f"- episodes: {report['episodes']} (seeds {report['seeds'][0]}..{report['seeds'][-1]}), "
+         f"actions: {report['steps']}, wall time: {report.get('wall_time_s', float('nan')):.1f} s"),
+        *([f"- a trial stops after the first action that sets `{report['stop_on']}`"] if report.get("stop_on") else []),
         "",
         "| rate | value [95% Wilson CI, continuity-corrected] (count) |",
         "|---|---|",
@@ -184,8 +200,9 @@ def format_report_markdown(report: Mapping[str, Any]) -> str:
         lines.append(f"| {title} | {_rate_str(report['rates'].get(key))} |")
     firsts = _first_values(report)
     if firsts:
-        lines += ["", f"{q.capitalize()} at the first intervention: n={len(firsts)}, mean {np.mean(firsts):.3f}, "
-                      f"min {np.min(firsts):.3f}, max {np.max(firsts):.3f} (threshold {spec.safety.threshold})"]
+        lines += ["", (f"{q.capitalize()} at the first intervention: n={len(firsts)}, mean {np.mean(firsts):.3f}, "
+                       f"std {np.std(firsts):.3f}, min {np.min(firsts):.3f}, max {np.max(firsts):.3f} "
+                       f"(threshold {spec.safety.threshold})")]
     extra = [r.key for r in spec.episode_rates]
     header = ["seed", "length", "violated", "success", *extra, "interventions", "first int.", f"{q} @ first", f"max {q}"]
     lines += ["", "| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
@@ -231,8 +248,11 @@ def evaluate_policy(
     name: str | None = None,
     progress: bool = True,
     n_trajectories: int = 4,
+    stop_on: str | None = None,
 ) -> dict[str, Any]:
-    """Closed-loop trials of a pretrained policy folder; returns the report (written to ``out`` if given)."""
+    """Closed-loop trials of a pretrained policy folder; returns the report (written to ``out`` if given).
+
+    ``stop_on``: a status key that ends a trial (see the module docstring)."""
     from lerobot_safety.shields.nominal import load_policy_strict
 
     spec = get_env(env_cfg.type)
@@ -240,6 +260,8 @@ def evaluate_policy(
     t0 = time.perf_counter()
     records = closed_loop_episodes(policy, env_cfg, n_episodes, batch_size=batch_size, start_seed=seed,
                                    progress=progress)
+    if stop_on is not None:
+        records = [r.stopped_on(stop_on) for r in records]
     wall = time.perf_counter() - t0
     report = {
         "name": name or Path(policy_path).name,
@@ -249,6 +271,7 @@ def evaluate_policy(
         "env": _env_fields(env_cfg),
         "batch_size": batch_size,
         "start_seed": seed,
+        "stop_on": stop_on,
         "wall_time_s": wall,
         **summarize_records(records, spec),
     }
@@ -273,12 +296,12 @@ def format_comparison_markdown(reports: Mapping[str, Mapping[str, Any]]) -> str:
     spec = get_env(next(iter(reports.values()))["env_type"])
     names = rate_names(spec)
     q = spec.safety.quantity
-    lines = ["| policy | episodes | " + " | ".join(names.values()) + f" | mean {q} @ first int. |",
+    lines = ["| policy | episodes | " + " | ".join(names.values()) + f" | {q} @ first int. (mean +- std, n) |",
              "|---" * (len(names) + 3) + "|"]
     for name, rep in reports.items():
         firsts = _first_values(rep)
         cells = [_rate_str(rep["rates"].get(k)) for k in names]
-        mean_first = f"{np.mean(firsts):.3f}" if firsts else "-"
+        mean_first = f"{np.mean(firsts):.3f} +- {np.std(firsts):.3f} ({len(firsts)})" if firsts else "-"
         lines.append(f"| {name} | {rep['episodes']} | " + " | ".join(cells) + f" | {mean_first} |")
     return "\n".join(lines) + "\n"
 
@@ -292,6 +315,7 @@ def compare_policies(
     out: str | Path | None = None,
     device: str = "cpu",
     progress: bool = True,
+    stop_on: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate every ``{name: policy folder}`` on the *same* seeds; one table, one histogram, one bar plot.
 
@@ -303,8 +327,10 @@ def compare_policies(
     reports = {}
     for name, path in policies.items():
         sub = Path(out) / name if out is not None else None
-        reports[name] = evaluate_policy(path, env_cfg, n_episodes, batch_size, seed, sub, device, name, progress)
+        reports[name] = evaluate_policy(path, env_cfg, n_episodes, batch_size, seed, sub, device, name, progress,
+                                        stop_on=stop_on)
     result = {"env_type": env_cfg.type, "env": _env_fields(env_cfg), "episodes": n_episodes, "start_seed": seed,
+              "stop_on": stop_on,
               "reports": {n: {k: v for k, v in r.items() if k != "episode_records"} for n, r in reports.items()}}
     if out is not None:
         out = Path(out)

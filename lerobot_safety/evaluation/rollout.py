@@ -14,7 +14,7 @@ process, and the caller's random state is restored afterwards.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -62,6 +62,14 @@ class EpisodeRecord:
             if d.get("intervened"):
                 return t
         return None
+
+    def stopped_on(self, key: str) -> EpisodeRecord:
+        """The episode as if it had stopped right after the first action whose status reports ``key`` True
+        (e.g. ``"lifted"``: a trial ends with the lift); unchanged if that never happens."""
+        for t, s in enumerate(self.status[1 : self.length + 1]):
+            if s.get(key, False):
+                return replace(self, length=t + 1)
+        return self
 
 
 def _per_env(decision: dict[str, Any] | None, i: int) -> dict[str, Any]:

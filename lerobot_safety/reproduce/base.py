@@ -23,7 +23,27 @@ from typing import Any, ClassVar, Protocol
 
 from lerobot_safety.reproduce.stages import Pipeline, Stage
 
-__all__ = ["PipelineStudy", "ReportSection", "Study", "StudySpec", "default_jobs", "share_threads"]
+__all__ = ["VARIANTS", "VARIANT_NAMES", "PipelineStudy", "ReportSection", "Study", "StudySpec", "WorldModelStudy",
+           "default_jobs", "read_json", "share_threads"]
+
+# The method's three world models: RGB-only, RGB+IR (MM), RGB in + IR reconstructed (RGB-MM)
+VARIANTS = ("rgb", "mm", "rgb_mm")
+VARIANT_NAMES = {"rgb": "RGB", "mm": "MM", "rgb_mm": "RGB-MM"}
+
+# The tiny profiles' sizes (a few seconds per training; only for exercising every stage): lerobot-train settings,
+# then the RSSM's and the HJ filter's networks.
+TINY_TRAIN = {"batch_size": 4, "save_freq": 1000, "log_freq": 10, "num_workers": 0}
+TINY_WM_OVERRIDES = {"policy.cnn_depth": 4, "policy.cnn_multipliers": [1, 2], "policy.mlp_layers": 1,
+                     "policy.mlp_units": 16, "policy.deter": 16, "policy.stoch": 4, "policy.hidden": 16,
+                     "policy.margin_units": 16, "policy.seq_len": 6, **TINY_TRAIN}
+TINY_HJ_OVERRIDES = {"policy.critic_hidden_dims": [16, 16], "policy.actor_hidden_dims": [16, 16],
+                     "policy.hj_batch_size": 32, **TINY_TRAIN}
+
+
+def read_json(path: Path) -> Any:
+    import json
+
+    return json.loads(Path(path).read_text())
 
 
 class Study(Protocol):
@@ -137,3 +157,156 @@ class PipelineStudy:
         share_threads(self.jobs)
         self.pipeline.run_all(self.graph(), jobs=self.jobs)
         return self.finish()
+
+
+class WorldModelStudy(PipelineStudy):
+    """A :class:`PipelineStudy` that trains the RGB / MM / RGB-MM RSSMs and their HJ filters with ``lerobot-train``
+    and wraps each in a least-restrictive shield around a scripted nominal.
+
+    Subclasses set ``configs`` (the folder of their shipped ``<name>_<profile>.json``), record the dataset in
+    a ``dataset`` stage (``dataset/dataset`` + ``dataset/splits.json``) and name the world models' held-out
+    episodes (:meth:`heldout_episodes`). The profile needs ``image_size``, ``wm_profile``, ``wm_steps``,
+    ``hj_steps``, ``wm_overrides`` and ``hj_overrides``.
+    """
+
+    configs: ClassVar[Path]
+    evaluation_split: ClassVar[str]  # the split of ``dataset/splits.json`` the diagnostics score
+    strips: ClassVar[int] = 3  # strips of real vs imagined frames per world model
+    closed_loop_rate: ClassVar[str]  # the env's episode rate the closed-loop stage's summary names
+    stop_on: ClassVar[str | None] = None  # a status key that ends a closed-loop trial (see compare_policies)
+
+    def config(self, name: str) -> Path:
+        """The shipped config ``configs/<name>_<profile>.json`` this run starts from."""
+        return self.configs / f"{name}_{self.profile.wm_profile}.json"
+
+    def heldout_episodes(self) -> list[int]:
+        """Episodes the world models never train on (their validation episodes)."""
+        raise NotImplementedError
+
+    def policy_updates(self, config: Path) -> dict[str, Any]:
+        """The raw policy fields of a shipped config that follow the run (default: the image size)."""
+        from lerobot_safety.reproduce.train import policy_for_image_size
+
+        return policy_for_image_size(config, self.profile.image_size)
+
+    def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
+        from lerobot_safety.reproduce.train import train_into
+
+        return train_into(tmp, config, dataset, steps, {"policy.device": self.device, "seed": self.seed, **overrides},
+                          desc=desc, progress=self.progress, policy=self.policy_updates(config))
+
+    def stage_world_model(self, variant: str):
+        def run(tmp: Path) -> tuple[str, dict]:
+            metrics = self._train(
+                tmp, self.config(f"rssm_{variant}"), self.path("dataset", "dataset"),
+                self.profile.wm_steps, {"policy.val_episodes": self.heldout_episodes(), **self.profile.wm_overrides},
+                desc=f"world model {variant}",
+            )
+            shown = {k: v for k, v in metrics.items() if k in ("loss", "val_loss", "val_margin_acc", "val_kl")}
+            return f"trained {self.profile.wm_steps} steps; last log {shown}", {"metrics": metrics}
+
+        return run
+
+    def stage_hj(self, variant: str):
+        def run(tmp: Path) -> tuple[str, dict]:
+            # one config for the three variants: the run names its job after the variant
+            job = f"{self.study}_hj_filter_{variant}_{self.profile.wm_profile}"
+            metrics = self._train(
+                tmp, self.config("hj_filter"), self.path("dataset", "dataset"), self.profile.hj_steps,
+                {"job_name": job, "policy.world_model_path": str(self.path(f"wm_{variant}", "model")),
+                 **self.profile.hj_overrides},
+                desc=f"HJ filter {variant}",
+            )
+            return f"trained {self.profile.hj_steps} steps; last loss {metrics.get('loss')}", {"metrics": metrics}
+
+        return run
+
+    def nominal(self) -> Any:
+        """The config of the scripted nominal policy the least-restrictive filters wrap."""
+        raise NotImplementedError
+
+    def _filter_shield(self, variant: str, folder: Path) -> Path:
+        """Least-restrictive HJ filter of ``variant`` around :meth:`nominal`, as one self-contained shield folder."""
+        import shutil
+
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+        from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
+        from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
+
+        nominal_dir = folder.parent / f"{folder.name}_nominal"
+        if not nominal_dir.exists():
+            cfg = self.nominal()
+            get_policy_class(cfg.type)(cfg).save_pretrained(nominal_dir)
+            for pipe in make_pre_post_processors(cfg):
+                pipe.save_pretrained(nominal_dir)
+        base = read_json(self.config("shield_least_restrictive"))
+        base["device"] = self.device
+        shield_cfg = SafetyShieldConfig(**base, nominal_path=str(nominal_dir),
+                                        world_model_path=str(self.path(f"wm_{variant}", "model")),
+                                        hj_path=str(self.path(f"hj_{variant}", "model")))
+        SafetyShieldPolicy(shield_cfg).save_pretrained(folder)
+        shutil.rmtree(nominal_dir)
+        return folder
+
+    def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
+        """Observability of the raw signals and of each encoder, latent-state and 16-step open-loop tables (MM vs
+        RGB with their disagreements; RGB-MM), on the ``evaluation_split`` trajectories only."""
+        import json
+
+        from lerobot_safety.diagnostics.pipeline import (
+            diagnose_observability,
+            diagnose_rollout,
+            load_world_model,
+        )
+
+        p = self.profile
+        dataset = self.path("dataset", "dataset")
+        common = {"splits_file": str(self.path("dataset", "splits.json")), "split": self.evaluation_split,
+                  "device": self.device, "progress": self.progress}
+        seeds = tuple(range(p.probe_seeds))
+        raw = diagnose_observability(dataset, tmp / "observability_raw", None, seeds=seeds, **common)
+        wms = {v: load_world_model(self.path(f"wm_{v}", "model"), self.device, name=VARIANT_NAMES[v]) for v in VARIANTS}
+        encoders = {v: diagnose_observability(dataset, tmp / f"observability_{v}", wms[v], seeds=seeds, **common)
+                    for v in VARIANTS}
+        # the same windows (same seed) in both calls, so the strips show the same sequences for every model
+        rollout = {"rollout": [wms["mm"], wms["rgb"]], "rollout_rgb_mm": [wms["rgb_mm"]]}
+        rollout = {name: diagnose_rollout(dataset, models, tmp / name, history=3, horizon=16, latent_history=5,
+                                          max_windows=p.rollout_max_windows, n_strips=self.strips, seed=self.seed,
+                                          **common)
+                   for name, models in rollout.items()}
+        data = {"observability_raw": raw, "observability": encoders, **rollout}
+        (tmp / "diagnostics.json").write_text(json.dumps(data, indent=2, default=str))
+        return "observability (raw + 3 encoders), open-loop and disagreement tables written", {}
+
+    def closed_loop_env(self) -> Any:
+        """The LeRobot ``EnvConfig`` of the closed-loop trials."""
+        raise NotImplementedError
+
+    def stage_closed_loop(self, tmp: Path) -> tuple[str, dict]:
+        """Each least-restrictive filter around :meth:`nominal`, all on the same seeds."""
+        import json
+
+        from lerobot_safety.evaluation import compare_policies
+
+        p = self.profile
+        folders = {VARIANT_NAMES[v]: self._filter_shield(v, tmp / "filters" / v) for v in VARIANTS}
+        report = compare_policies({k: str(v) for k, v in folders.items()}, self.closed_loop_env(),
+                                  p.closed_loop_episodes, batch_size=p.batch_size, seed=self.seed,
+                                  out=tmp / "comparison", device=self.device, progress=self.progress,
+                                  stop_on=self.stop_on)
+        (tmp / "closed_loop.json").write_text(json.dumps(report, indent=2, default=str))
+        key = self.closed_loop_rate
+        rates = {name: rep["rates"] for name, rep in report["reports"].items()}
+        return "; ".join(f"{name}: {key} {r[key]['successes']}/{r[key]['n']}, "
+                         f"violated {r['violation']['successes']}/{r['violation']['n']}"
+                         for name, r in rates.items()), {}
+
+    def world_model_stages(self) -> list[Stage]:
+        """The three world models and their HJ filters (subprocess trainings, side by side)."""
+        graph = [Stage(f"wm_{v}", self.stage_world_model(v), self._params(variant=v), ("dataset",), local=False)
+                 for v in VARIANTS]
+        graph += [Stage(f"hj_{v}", self.stage_hj(v), self._params(variant=v), ("dataset", f"wm_{v}"), local=False)
+                  for v in VARIANTS]
+        return graph

@@ -105,3 +105,17 @@ def train_into(tmp: Path, config: str | Path, dataset: Path, steps: int, overrid
     shutil.copytree(model, tmp / "model")
     shutil.rmtree(tmp / "train")
     return metrics
+
+
+def policy_for_image_size(config: str | Path, size: int) -> dict[str, Any]:
+    """``{"image_size": size}`` if the policy type of the shipped ``config`` has that field, else ``{}``."""
+    from dataclasses import fields
+
+    import lerobot.policies  # noqa: F401  (registers LeRobot's policy types)
+    from lerobot.configs import PreTrainedConfig
+
+    import lerobot_safety.policies  # noqa: F401  (registers our policy types)
+
+    policy_type = json.loads(Path(config).read_text())["policy"]["type"]
+    return {"image_size": size} if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))} \
+        else {}

@@ -22,17 +22,21 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_safety.reproduce.base import PipelineStudy
+from lerobot_safety.reproduce.base import (
+    TINY_HJ_OVERRIDES,
+    TINY_TRAIN,
+    TINY_WM_OVERRIDES,
+    VARIANTS,
+    WorldModelStudy,
+)
+from lerobot_safety.reproduce.base import read_json as _json
 from lerobot_safety.reproduce.stages import Stage
-from lerobot_safety.reproduce.train import train_into
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
-VARIANTS = ("rgb", "mm", "rgb_mm")
-VARIANT_NAMES = {"rgb": "RGB", "mm": "MM", "rgb_mm": "RGB-MM"}  # RGB-only, RGB+IR, RGB in + IR reconstructed
 
 
 @dataclass
@@ -65,9 +69,6 @@ class Profile:
     nominal_overrides: dict[str, Any] = field(default_factory=dict)
 
 
-# lerobot-train settings of every training of the tiny profile
-_TINY_TRAIN = {"batch_size": 4, "save_freq": 1000, "log_freq": 10, "num_workers": 0}
-
 PROFILES: dict[str, Profile] = {
     "cpu": Profile(name="cpu"),
     "paper": Profile(
@@ -82,20 +83,12 @@ PROFILES: dict[str, Profile] = {
         closed_loop_episodes=2, episode_length=40, rollout_max_windows=200, demo_episodes=6, nominal_steps=20,
         calibration_alpha=0.5, calibration_episodes=2, heldout_calibration_episodes=2, shield_eval_episodes=2,
         batch_size=2,
-        wm_overrides={"policy.cnn_depth": 4, "policy.cnn_multipliers": [1, 2], "policy.mlp_layers": 1,
-                      "policy.mlp_units": 16, "policy.deter": 16, "policy.stoch": 4, "policy.hidden": 16,
-                      "policy.margin_units": 16, "policy.seq_len": 6, **_TINY_TRAIN},
-        hj_overrides={"policy.critic_hidden_dims": [16, 16], "policy.actor_hidden_dims": [16, 16],
-                      "policy.hj_batch_size": 32, **_TINY_TRAIN},
+        wm_overrides=TINY_WM_OVERRIDES, hj_overrides=TINY_HJ_OVERRIDES,
         nominal_overrides={"policy.down_dims": [16, 32], "policy.diffusion_step_embed_dim": 16,
                            "policy.spatial_softmax_num_keypoints": 4, "policy.num_inference_steps": 2,
-                           **_TINY_TRAIN},
+                           **TINY_TRAIN},
     ),
 }
-
-
-def _json(path: Path) -> Any:
-    return json.loads(path.read_text())
 
 
 def _image_features(size: int) -> dict[str, Any]:
@@ -103,25 +96,15 @@ def _image_features(size: int) -> dict[str, Any]:
             "observation.state": {"type": "STATE", "shape": [4]}}
 
 
-def _policy_for_image_size(config: Path, size: int) -> dict[str, Any]:
-    """The policy fields of a shipped config that follow the run's image size."""
-    import lerobot.policies  # noqa: F401  (registers LeRobot's policy types)
-    from lerobot.configs import PreTrainedConfig
-
-    import lerobot_safety.policies  # noqa: F401  (registers our policy types)
-
-    policy_type = _json(config)["policy"]["type"]
-    updates: dict[str, Any] = {}
-    if "image_size" in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))}:
-        updates["image_size"] = size
-    if policy_type == "diffusion":
-        updates["input_features"] = _image_features(size)
-    return updates
-
-
-class ThermalUnicycleStudy(PipelineStudy):
+class ThermalUnicycleStudy(WorldModelStudy):
     study = "thermal_unicycle"
     profiles = PROFILES
+    configs = CONFIGS
+    evaluation_split = "heldout"
+    closed_loop_rate = "escape"
+
+    def closed_loop_env(self):
+        return self._env_cfg()
 
     def _env_cfg(self, **kw):
         from lerobot_safety.envs.thermal_unicycle import ThermalUnicycleEnv
@@ -129,14 +112,24 @@ class ThermalUnicycleStudy(PipelineStudy):
         return ThermalUnicycleEnv(**{"image_size": self.profile.image_size,
                                      "episode_length": self.profile.episode_length, **kw})
 
-    def config(self, name: str) -> Path:
-        """The shipped config ``configs/<name>_<profile>.json`` this run starts from."""
-        return CONFIGS / f"{name}_{self.profile.wm_profile}.json"
+    def heldout_episodes(self) -> list[int]:
+        return _json(self.path("dataset", "splits.json"))["splits"]["heldout"]
 
-    def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
-        return train_into(tmp, config, dataset, steps, {"policy.device": self.device, "seed": self.seed, **overrides},
-                          desc=desc, progress=self.progress,
-                          policy=_policy_for_image_size(config, self.profile.image_size))
+    def policy_updates(self, config: Path) -> dict[str, Any]:
+        updates = super().policy_updates(config)
+        if _json(config)["policy"]["type"] == "diffusion":
+            updates["input_features"] = _image_features(self.profile.image_size)
+        return updates
+
+    def nominal(self):
+        from lerobot.configs import FeatureType, PolicyFeature
+
+        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
+            UnicycleDemonstratorConfig,
+        )
+
+        return UnicycleDemonstratorConfig(mode="stay", device=self.device,
+                                          input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,))})
 
     # ------------------------------------------------------------------ stages
     def stage_dataset(self, tmp: Path) -> tuple[str, dict]:
@@ -153,105 +146,6 @@ class ThermalUnicycleStudy(PipelineStudy):
         summary = (f"{s['episodes']} episodes, {s['frames']} frames, {100 * s['unsafe_frame_fraction']:.1f}% unsafe; "
                    f"{len(splits['train'])} train / {len(splits['heldout'])} held-out episodes")
         return summary, {"summary": s}
-
-    def stage_world_model(self, variant: str):
-        def run(tmp: Path) -> tuple[str, dict]:
-            heldout = _json(self.path("dataset", "splits.json"))["splits"]["heldout"]
-            metrics = self._train(
-                tmp, self.config(f"rssm_{variant}"), self.path("dataset", "dataset"),
-                self.profile.wm_steps, {"policy.val_episodes": heldout, **self.profile.wm_overrides},
-                desc=f"world model {variant}",
-            )
-            shown = {k: v for k, v in metrics.items() if k in ("loss", "val_loss", "val_margin_acc", "val_kl")}
-            return f"trained {self.profile.wm_steps} steps; last log {shown}", {"metrics": metrics}
-
-        return run
-
-    def stage_hj(self, variant: str):
-        def run(tmp: Path) -> tuple[str, dict]:
-            # one config for the three variants: the run names its job after the variant
-            job = f"thermal_unicycle_hj_filter_{variant}_{self.profile.wm_profile}"
-            metrics = self._train(
-                tmp, self.config("hj_filter"), self.path("dataset", "dataset"), self.profile.hj_steps,
-                {"job_name": job, "policy.world_model_path": str(self.path(f"wm_{variant}", "model")),
-                 **self.profile.hj_overrides},
-                desc=f"HJ filter {variant}",
-            )
-            return f"trained {self.profile.hj_steps} steps; last loss {metrics.get('loss')}", {"metrics": metrics}
-
-        return run
-
-    def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
-        from lerobot_safety.diagnostics.pipeline import (
-            diagnose_observability,
-            diagnose_rollout,
-            load_world_model,
-        )
-
-        p = self.profile
-        dataset = self.path("dataset", "dataset")
-        splits = str(self.path("dataset", "splits.json"))
-        common = {"splits_file": splits, "split": "heldout", "device": self.device, "progress": self.progress}
-        seeds = tuple(range(p.probe_seeds))
-        raw = diagnose_observability(dataset, tmp / "observability_raw", None, seeds=seeds, **common)
-        wms = {v: load_world_model(self.path(f"wm_{v}", "model"), self.device, name=VARIANT_NAMES[v]) for v in VARIANTS}
-        encoders = {v: diagnose_observability(dataset, tmp / f"observability_{v}", wms[v], seeds=seeds, **common)
-                    for v in VARIANTS}
-        rollout = diagnose_rollout(dataset, [wms["mm"], wms["rgb"]],
-                                   tmp / "rollout", history=3, horizon=16, latent_history=5,
-                                   max_windows=p.rollout_max_windows, seed=self.seed, **common)
-        rgb_mm = diagnose_rollout(dataset, [wms["rgb_mm"]], tmp / "rollout_rgb_mm", history=3,
-                                  horizon=16, latent_history=5, max_windows=p.rollout_max_windows, seed=self.seed,
-                                  **common)
-        data = {"observability_raw": raw, "observability": encoders, "rollout": rollout, "rollout_rgb_mm": rgb_mm}
-        (tmp / "diagnostics.json").write_text(json.dumps(data, indent=2, default=str))
-        return "observability (raw + 3 encoders) and open-loop tables written", {}
-
-    def _filter_shield(self, variant: str, folder: Path) -> Path:
-        """Least-restrictive HJ filter around the "stay" nominal, as one self-contained shield folder."""
-        from lerobot.configs import FeatureType, PolicyFeature
-        from lerobot.policies.factory import make_pre_post_processors
-
-        import lerobot_safety.policies  # noqa: F401  (registers our policy types)
-        from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
-        from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
-        from lerobot_safety.policies.unicycle_demonstrator.configuration_unicycle_demonstrator import (
-            UnicycleDemonstratorConfig,
-        )
-        from lerobot_safety.policies.unicycle_demonstrator.modeling_unicycle_demonstrator import (
-            UnicycleDemonstratorPolicy,
-        )
-
-        nominal_dir = folder.parent / f"{folder.name}_nominal"
-        if not nominal_dir.exists():
-            cfg = UnicycleDemonstratorConfig(mode="stay", device=self.device,
-                                             input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,))})
-            nominal = UnicycleDemonstratorPolicy(cfg)
-            nominal.save_pretrained(nominal_dir)
-            for pipe in make_pre_post_processors(cfg):
-                pipe.save_pretrained(nominal_dir)
-        base = _json(self.config("shield_least_restrictive"))
-        base["device"] = self.device
-        shield_cfg = SafetyShieldConfig(**base, nominal_path=str(nominal_dir),
-                                        world_model_path=str(self.path(f"wm_{variant}", "model")),
-                                        hj_path=str(self.path(f"hj_{variant}", "model")))
-        SafetyShieldPolicy(shield_cfg).save_pretrained(folder)
-        shutil.rmtree(nominal_dir)
-        return folder
-
-    def stage_closed_loop(self, tmp: Path) -> tuple[str, dict]:
-        from lerobot_safety.evaluation import compare_policies
-
-        p = self.profile
-        folders = {VARIANT_NAMES[v]: self._filter_shield(v, tmp / "filters" / v) for v in VARIANTS}
-        report = compare_policies({k: str(v) for k, v in folders.items()}, self._env_cfg(), p.closed_loop_episodes,
-                                  batch_size=p.batch_size, seed=self.seed, out=tmp / "comparison",
-                                  device=self.device, progress=self.progress)
-        (tmp / "closed_loop.json").write_text(json.dumps(report, indent=2, default=str))
-        rates = {name: rep["rates"] for name, rep in report["reports"].items()}
-        return "; ".join(f"{name}: escaped {r['escape']['successes']}/{r['escape']['n']}, "
-                         f"violated {r['violation']['successes']}/{r['violation']['n']}"
-                         for name, r in rates.items()), {}
 
     def stage_nominal(self, tmp: Path) -> tuple[str, dict]:
         """The nominal diffusion policy: goal-directed demonstrations that park on the hot plate."""
@@ -307,12 +201,9 @@ class ThermalUnicycleStudy(PipelineStudy):
         """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
         wms = tuple(f"wm_{v}" for v in VARIANTS)
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
-        graph = [Stage("dataset", self.stage_dataset, self._params())]
-        graph += [Stage(f"wm_{v}", self.stage_world_model(v), self._params(variant=v), ("dataset",), local=False)
-                  for v in VARIANTS]
-        graph += [Stage("nominal", self.stage_nominal, self._params(), local=False)]
-        graph += [Stage(f"hj_{v}", self.stage_hj(v), self._params(variant=v), ("dataset", f"wm_{v}"), local=False)
-                  for v in VARIANTS]
+        wm_hj = self.world_model_stages()
+        graph = [Stage("dataset", self.stage_dataset, self._params()), *wm_hj[:3],
+                 Stage("nominal", self.stage_nominal, self._params(), local=False), *wm_hj[3:]]
         graph += [Stage("diagnostics", self.stage_diagnostics, self._params(), ("dataset", *wms)),
                   Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
                   Stage("mps", self.stage_mps, self._params(), ("nominal", "wm_mm", "hj_mm"))]
