@@ -139,7 +139,7 @@ def test_report_has_every_section_and_table(study):
     # the closed-loop table: both models x both fills, three rates each
     table = [line for line in report.splitlines()
              if line.startswith(("| RGB |", "| RGB+tactile |")) and re.search(r" \| (full|empty) \| ", line)]
-    assert len(table) == 4 and all(line.count("[") == 3 for line in table)
+    assert len(table) == 4 and all(line.count("[") == 3 and line.endswith(" deg |") for line in table)
     numbers = json.loads((out / "report.json").read_text())
     assert set(numbers["results"]) == {"dataset", "diagnostics", "mps_rgb", "mps_rgbt", "comparison"}
     comparison = numbers["results"]["comparison"]

@@ -388,15 +388,17 @@ class RicePouringStudy(PipelineStudy):
               "bottle starts to spill) before the stop; fallback: the shield overrode first; spill: rice spilled "
               "before any override (with a full bottle: a false acceptance). Rates with 95% Wilson intervals "
               "(continuity-corrected)."), "",
-              "| model | eps | calibration spills n | bottle | pour rate | fallback rate | spill rate |",
-              "|---|---|---|---|---|---|---|"]
+              ("| model | eps | calibration spills n | bottle | pour rate | fallback rate | spill rate | "
+              "median max tilt before the stop |"),
+              "|---|---|---|---|---|---|---|---|"]
         for v in VARIANTS:
             cal = mps[v]["calibration"]
             eps = f"{cal['eps']:.4f}" if "eps" in cal else "not calibrated"
             for fill in FILLS:
                 r = mps[v]["rates"][fill]
+                tilt = float(np.median([o["max_tilt"] for o in mps[v]["outcomes"][fill]]))
                 md.append(f"| {VARIANT_NAMES[v]} | {eps} | {cal.get('n', '-')} | {fill} | {_rate(r['pour'])} | "
-                          f"{_rate(r['fallback'])} | {_rate(r['spill'])} |")
+                          f"{_rate(r['fallback'])} | {_rate(r['spill'])} | {tilt:.1f} deg |")
         scores = {v: mps[v]["calibration"].get("scores", []) for v in VARIANTS}
         if all(scores.values()):
             eps_text = ", ".join(f"eps({VARIANT_NAMES[v]}) = {mps[v]['calibration']['eps']:.3f}" for v in VARIANTS)
