@@ -29,7 +29,7 @@ __all__ = [
 ]
 
 # World-model-facing pipelines (``lerobot-safety diagnose observability|rollout``).
-from lerobot_safety.diagnostics.pipeline import (  # noqa: E402
+from lerobot_safety.diagnostics.pipeline import (
     SafetyFrames,
     WorldModel,
     check_frames,
@@ -46,11 +46,11 @@ __all__ += [
     "SafetyFrames",
     "WorldModel",
     "check_frames",
-    "model_inputs",
     "diagnose_observability",
     "diagnose_rollout",
     "disagreement_confusions",
     "load_safety_frames",
     "load_world_model",
+    "model_inputs",
     "raw_signal_embeddings",
 ]
