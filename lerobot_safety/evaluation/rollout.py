@@ -65,10 +65,12 @@ class EpisodeRecord:
 
     def stopped_on(self, key: str) -> EpisodeRecord:
         """The episode as if it had stopped right after the first action whose status reports ``key`` True
-        (e.g. ``"lifted"``: a trial ends with the lift); unchanged if that never happens."""
+        (e.g. ``"lifted"``: a trial ends with the lift); unchanged if that never happens. The trial then ended
+        there, so its last status says ``is_success`` iff no status up to it was unsafe."""
         for t, s in enumerate(self.status[1 : self.length + 1]):
             if s.get(key, False):
-                return replace(self, length=t + 1)
+                status = [*self.status[: t + 1], {**s, "is_success": not any(x["unsafe"] for x in self.status[: t + 2])}]
+                return replace(self, length=t + 1, status=status)
         return self
 
 
