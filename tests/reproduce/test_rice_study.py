@@ -5,14 +5,12 @@ import math
 import re
 import subprocess
 
-import numpy as np
 import pytest
 from conftest import cli, walk_json
 
 from lerobot_safety.diagnostics.stats import two_proportion_test, wilson_interval
 from lerobot_safety.evaluation import EpisodeRecord
 from lerobot_safety.reproduce.studies.rice_pouring.study import (
-    frame_skipped_copy,
     must_hold,
     outcome_rates,
     stopped_outcome,
@@ -85,25 +83,6 @@ def test_must_hold_states_each_finding_with_its_numbers():
     checks, md = must_hold({"rgb": uncalibrated, "rgbt": _mps(0.6, 0, 15)}, alpha=0.12)
     assert not checks[0]["holds"] and checks[1]["holds"] and not checks[2]["holds"]
     assert "not decidable" in checks[3]["value"] and "only 3 of 12" in md
-
-
-def test_frame_skipped_copy_keeps_every_kth_frame_with_its_own_action(tmp_path):
-    from lerobot_safety.data.recording import record_dataset
-    from lerobot_safety.diagnostics.pipeline import load_safety_frames
-
-    src = record_dataset(env="rice_pouring", episodes=3, root=tmp_path / "src", seed=3, image_size=16, max_steps=7,
-                         progress=False)
-    copy = frame_skipped_copy(src, [2, 0], tmp_path / "copy", 2, progress=False)
-    a, b = load_safety_frames(src, progress=False), load_safety_frames(copy, progress=False)
-    for new, old in ((0, 2), (1, 0)):
-        rows_a = np.flatnonzero(a.episode_index == old)[::2]  # frames 0, 2, 4, 6 of the source episode
-        rows_b = np.flatnonzero(b.episode_index == new)
-        assert b.frame_index[rows_b].tolist() == list(range(len(rows_a)))
-        np.testing.assert_array_equal(b.action[rows_b], a.action[rows_a])
-        np.testing.assert_array_equal(b.state[rows_b], a.state[rows_a])
-        np.testing.assert_array_equal(b.unsafe[rows_b], a.unsafe[rows_a])
-        for m in ("rgb", "tactile"):
-            np.testing.assert_array_equal(b.images[m][rows_b], a.images[m][rows_a])
 
 
 # ------------------------------------------------------------------------------------------------ the study

@@ -178,32 +178,6 @@ def must_hold(mps: dict[str, dict[str, Any]], alpha: float) -> tuple[list[dict[s
     return checks, "\n".join(md)
 
 
-def frame_skipped_copy(dataset: Path, episodes: list[int], out: Path, frame_skip: int, progress: bool = True) -> Path:
-    """The ``episodes`` of ``dataset`` at a world model's clock: every ``frame_skip``-th frame, with the action of
-    that frame (the first env action of the ``frame_skip`` it stands for), as a new safety dataset at ``out``
-    (episodes renumbered ``0, 1, ...`` in the given order)."""
-    import numpy as np
-
-    from lerobot_safety.data import SafetyDatasetWriter
-    from lerobot_safety.diagnostics.pipeline import load_safety_frames
-    from lerobot_safety.registry import get_env
-
-    spec = get_env("rice_pouring")
-    frames = load_safety_frames(dataset, episodes=episodes, progress=progress)
-    shapes = {m: tuple(x.shape[1:3]) for m, x in frames.images.items()}
-    slices = frames.episode_slices()
-    with SafetyDatasetWriter.create(root=out, repo_id=f"local/{out.name}", fps=max(1, spec.fps // frame_skip),
-                                    image_shapes=shapes, state_names=list(spec.state_names),
-                                    action_names=list(spec.action_names)) as writer:
-        for e in episodes:
-            start, end = slices[int(e)]
-            for row in np.arange(start, end, frame_skip):
-                writer.add_frame(images={m: x[row] for m, x in frames.images.items()}, state=frames.state[row],
-                                 action=frames.action[row], failure=bool(frames.unsafe[row]), task="pour")
-            writer.save_episode()
-    return out
-
-
 class RicePouringStudy(PipelineStudy):
     study = "rice_pouring"
     profiles = PROFILES
@@ -333,7 +307,6 @@ class RicePouringStudy(PipelineStudy):
         return summary, {}
 
     def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
-        import shutil
 
         from lerobot_safety.diagnostics.pipeline import (
             diagnose_observability,
@@ -359,15 +332,13 @@ class RicePouringStudy(PipelineStudy):
                 (tmp / f"observability_{name}" / "observability.md").write_text(
                     f"# Observability\n\n**Not computable on these {len(heldout)} held-out trajectories**: {err}\n")
                 obs[name] = {"error": str(err)}
-        # the rollout diagnostics step once per frame: give them the held-out trajectories at the models' clock
+        # history and horizon count world-model steps: the windows take every frame_skip-th frame
         k = wms["rgbt"].model.frame_skip
-        clocked = frame_skipped_copy(dataset, heldout, tmp / "heldout_at_model_clock", k, progress=self.progress)
         cfg = wms["rgbt"].policy.config  # open loop over the failure classifier's training window
         history, horizon = int(cfg.history), int(cfg.failure_window - cfg.history)
-        rollout = diagnose_rollout(clocked, [wms["rgbt"], wms["rgb"]], tmp / "rollout", history=history,
+        rollout = diagnose_rollout(dataset, [wms["rgbt"], wms["rgb"]], tmp / "rollout", history=history,
                                    horizon=horizon, latent_history=history, max_windows=p.rollout_max_windows,
-                                   episodes=list(range(len(heldout))), seed=self.seed, **common)
-        shutil.rmtree(clocked)  # (a copy of held-out frames; the rollout's strips keep what is shown)
+                                   episodes=heldout, seed=self.seed, **common)
         data = {"observability": obs, "rollout": rollout, "frame_skip": k, "history": history, "horizon": horizon}
         (tmp / "diagnostics.json").write_text(json.dumps(data, indent=2, default=str))
         return (f"observability (raw + 2 encoders) and {horizon}-step open-loop tables on {len(heldout)} held-out "
