@@ -154,7 +154,10 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1) -> None:
         if unknown or len(set(names)) != len(names):
             raise ValueError(f"bad pipeline graph in {pipeline.out}: unknown inputs {sorted(unknown)} or duplicate "
                              "stage names")
-    pending = list(nodes)
+    # Ready stages start in order of how much work waits on them (their transitive dependents; ties keep the
+    # given order), so that e.g. a second study's dataset starts before the first study's last trainings.
+    dependents = {id(p): _dependent_counts([s for q, s in nodes if q is p]) for p, _ in nodes}
+    pending = sorted(nodes, key=lambda n: -dependents[id(n[0])][n[1].name])
     running: dict[Future, tuple[Pipeline, Stage]] = {}
     error: BaseException | None = None
     slots = max(1, jobs)
@@ -180,6 +183,23 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1) -> None:
                     error = future.exception()
     if error is not None:
         raise error
+
+
+def _dependent_counts(stages: Sequence[Stage]) -> dict[str, int]:
+    """Per stage, the number of stages that need it directly or indirectly."""
+    children: dict[str, set[str]] = {s.name: set() for s in stages}
+    for s in stages:
+        for i in s.inputs:
+            if i in children:
+                children[i].add(s.name)
+
+    def below(name: str, seen: set[str]) -> set[str]:
+        for child in children[name] - seen:
+            seen.add(child)
+            below(child, seen)
+        return seen
+
+    return {name: len(below(name, set())) for name in children}
 
 
 class ForeignFolderError(FileExistsError):

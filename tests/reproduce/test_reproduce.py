@@ -166,6 +166,26 @@ def test_run_graph_schedules_several_pipelines_together(tmp_path):
         run_graph([(Pipeline(tmp_path / "c", log=lambda m: None), stage("x", True, ("data",)))])
 
 
+def test_run_graph_starts_the_stage_most_work_waits_on_first(tmp_path):
+    from lerobot_safety.reproduce.stages import Stage, run_graph
+
+    order: list[str] = []
+
+    def stage(name, inputs=()):
+        def run(tmp):
+            order.append(f"{tmp.parent.name}/{name}")
+            return name, {}
+
+        return Stage(name, run, {}, inputs, local=False)
+
+    a, b = Pipeline(tmp_path / "a", log=lambda m: None), Pipeline(tmp_path / "b", log=lambda m: None)
+    # listed first, but nothing waits on a/leaf; b/data unlocks two trainings and an evaluation after them
+    nodes = [(a, stage("leaf")), (b, stage("data")), (b, stage("t1", ("data",))), (b, stage("t2", ("data",))),
+             (b, stage("eval", ("t1", "t2")))]
+    run_graph(nodes, jobs=1)
+    assert order == ["b/data", "b/t1", "b/t2", "a/leaf", "b/eval"]
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
