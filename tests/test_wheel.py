@@ -88,8 +88,11 @@ def test_wheel_ships_configs_and_cards_and_imports_from_the_install(installed_wh
     assert out["contents"]["thermal_unicycle/rssm_mm_cpu"]["policy"]["type"] == "safety_rssm"
     # `lerobot-safety configs` lists them per study
     listed = out["listing"].split()
-    assert listed[0] == "thermal_unicycle:" and set(listed[1:]) >= {"thermal_unicycle/rssm_mm_cpu",
-                                                                   "thermal_unicycle/hj_filter_cpu"}
+    assert [t for t in listed if t.endswith(":")] == [f"{study}:" for study in checkout]
+    assert [t for t in listed if not t.endswith(":")] == [f"{s}/{n}" for s, names in checkout.items()
+                                                         for n in sorted(names)]
+    assert {"thermal_unicycle/rssm_mm_cpu", "thermal_unicycle/hj_filter_cpu", "wax_melting/rssm_mm_cpu",
+            "rice_pouring/vit_wm_cpu"} <= set(listed)
     # the env's template, filled from the recorded dataset (substitute raises on any unfilled placeholder)
     assert "# Thermal Unicycle safety dataset (`someone/thermal-unicycle-test`)" in out["card"]
 
