@@ -74,3 +74,12 @@ def unicycle_32_dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("rssm_data") / "thermal_unicycle_32"
     return record_dataset(episodes=UNICYCLE_32_EPISODES, root=root, seed=UNICYCLE_32_SEED, image_size=32,
                           progress=False)
+
+
+def reproduce_tiny(study: str, out: Path, timeout: float):
+    """``lerobot-safety reproduce <study> --profile tiny`` into ``out`` (seed 0, CPU), as a user runs it."""
+    import subprocess
+
+    return subprocess.run([cli("lerobot-safety"), "reproduce", study, "--profile", "tiny", "--out", str(out),
+                           "--seed", "0", "--device", "cpu"], check=False, capture_output=True, text=True,
+                          timeout=timeout)

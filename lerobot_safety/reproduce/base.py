@@ -195,12 +195,9 @@ class WorldModelStudy(PipelineStudy):
         """Episodes the world models never train on (their validation episodes)."""
         raise NotImplementedError
 
-    def _train(self, tmp: Path, config: Path, dataset: Path, steps: int, overrides: dict, desc: str) -> dict:
-        return self.train(tmp, config, dataset, steps, overrides, desc)
-
     def stage_world_model(self, variant: str):
         def run(tmp: Path) -> tuple[str, dict]:
-            metrics = self._train(
+            metrics = self.train(
                 tmp, self.config(f"rssm_{variant}"), self.path("dataset", "dataset"),
                 self.profile.wm_steps, {"policy.val_episodes": self.heldout_episodes(), **self.profile.wm_overrides},
                 desc=f"world model {variant}",
@@ -214,7 +211,7 @@ class WorldModelStudy(PipelineStudy):
         def run(tmp: Path) -> tuple[str, dict]:
             # one config for the three variants: the run names its job after the variant
             job = f"{self.study}_hj_filter_{variant}_{self.profile.wm_profile}"
-            metrics = self._train(
+            metrics = self.train(
                 tmp, self.config("hj_filter"), self.path("dataset", "dataset"), self.profile.hj_steps,
                 {"job_name": job, "policy.world_model_path": str(self.path(f"wm_{variant}", "model")),
                  **self.profile.hj_overrides},

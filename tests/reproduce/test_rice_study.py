@@ -3,10 +3,9 @@
 import json
 import math
 import re
-import subprocess
 
 import pytest
-from conftest import cli, walk_json
+from conftest import reproduce_tiny, walk_json
 
 from lerobot_safety.diagnostics.stats import two_proportion_test, wilson_interval
 from lerobot_safety.evaluation import EpisodeRecord
@@ -86,16 +85,10 @@ def test_must_hold_states_each_finding_with_its_numbers():
 
 
 # ------------------------------------------------------------------------------------------------ the study
-def _reproduce(out, timeout):
-    return subprocess.run([cli("lerobot-safety"), "reproduce", "rice_pouring", "--profile", "tiny", "--out", str(out),
-                           "--seed", "0", "--device", "cpu"], check=False, capture_output=True, text=True,
-                          timeout=timeout)
-
-
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("rice_study")
-    proc = _reproduce(out, 1200)
+    proc = reproduce_tiny("rice_pouring", out, 1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, proc
 
@@ -144,7 +137,7 @@ def test_report_has_every_section_and_table(study):
 def test_rerun_skips_finished_stages(study):
     out, _ = study
     before = json.loads((out / "report.json").read_text())["results"]
-    proc = _reproduce(out, 600)
+    proc = reproduce_tiny("rice_pouring", out, 600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     skipped = set(re.findall(r"\[(\w+)\] up to date", proc.stdout))
     assert skipped >= {"dataset", "nominal", "diagnostics", "comparison",

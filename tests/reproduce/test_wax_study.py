@@ -4,10 +4,9 @@ study end to end on the tiny profile (every section and table present and well-f
 import json
 import math
 import re
-import subprocess
 
 import pytest
-from conftest import cli
+from conftest import reproduce_tiny
 
 from lerobot_safety.evaluation.report import value_stats
 from lerobot_safety.evaluation.rollout import EpisodeRecord
@@ -84,16 +83,10 @@ def test_must_hold_checks_on_the_method_findings():
 
 
 # ---------------------------------------------------------------------------- the study, tiny profile
-def _run(out, timeout):
-    return subprocess.run([cli("lerobot-safety"), "reproduce", "wax_melting", "--profile", "tiny", "--out", str(out),
-                           "--seed", "0", "--device", "cpu"], capture_output=True, text=True, timeout=timeout,
-                          check=False)
-
-
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("wax")
-    proc = _run(out, 1800)
+    proc = reproduce_tiny("wax_melting", out, 1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, proc
 
@@ -162,7 +155,7 @@ def test_splits_are_disjoint_trajectories_and_kept_from_the_world_models(study):
 def test_rerun_skips_finished_stages(study):
     out, _ = study
     before = json.loads((out / "report.json").read_text())
-    proc = _run(out, 600)
+    proc = reproduce_tiny("wax_melting", out, 600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert set(re.findall(r"\[(\w+)\] up to date", proc.stdout)) >= STAGES
     assert json.loads((out / "report.json").read_text())["results"] == before["results"]
