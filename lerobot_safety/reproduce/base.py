@@ -122,8 +122,19 @@ class PipelineStudy:
 
         return get_study(self.study)
 
+    # Profile fields that only the diagnostics stage reads: changing one reruns the diagnostics (and what reads
+    # their files), not the data, the trainings or the closed-loop trials.
+    diagnostics_fields: ClassVar[tuple[str, ...]] = ("probe_seeds", "probe_frame_stride", "rollout_max_windows")
+
     def _params(self, **extra) -> dict[str, Any]:
-        return {"profile": self.profile.__dict__, "seed": self.seed, "device": self.device, **extra}
+        """A stage's parameters (its cache key): the profile without :attr:`diagnostics_fields`, seed, device."""
+        profile = {k: v for k, v in self.profile.__dict__.items() if k not in self.diagnostics_fields}
+        return {"profile": profile, "seed": self.seed, "device": self.device, **extra}
+
+    def _diagnostics_params(self, **extra) -> dict[str, Any]:
+        """The diagnostics stage's parameters: :meth:`_params` plus the profile's :attr:`diagnostics_fields`."""
+        return self._params(diagnostics={k: getattr(self.profile, k) for k in self.diagnostics_fields
+                                         if hasattr(self.profile, k)}, **extra)
 
     def path(self, stage: str, *parts: str) -> Path:
         return self.out / stage / Path(*parts) if parts else self.out / stage

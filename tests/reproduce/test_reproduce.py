@@ -186,6 +186,27 @@ def test_run_graph_starts_the_stage_most_work_waits_on_first(tmp_path):
     assert order == ["b/data", "b/t1", "b/t2", "a/leaf", "b/eval"]
 
 
+@pytest.mark.parametrize("field, value", [("probe_frame_stride", 3), ("probe_seeds", 2), ("rollout_max_windows", 7)])
+def test_a_diagnostics_setting_changes_only_the_diagnostics_stage(tmp_path, field, value):
+    """Changing a probe / rollout setting of the profile reruns the diagnostics, not the data or the trainings."""
+    from lerobot_safety.reproduce.studies.thermal_unicycle.study import ThermalUnicycleStudy
+
+    def params(**profile):
+        study = ThermalUnicycleStudy(tmp_path, profile="tiny", device="cpu", progress=False)
+        for k, v in profile.items():
+            setattr(study.profile, k, v)
+        return {s.name: s.params for s in study.stages()}
+
+    before, after = params(), params(**{field: value})
+    assert set(before) == set(after) and "diagnostics" in before and len(before) > 5
+    changed = {name for name in before if before[name] != after[name]}
+    assert changed == {"diagnostics"}
+    assert after["diagnostics"]["diagnostics"][field] == value
+    # a setting every stage reads still changes every stage
+    widened = params(episodes=61)
+    assert {name for name in before if before[name] != widened[name]} == set(before)
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")

@@ -407,7 +407,7 @@ class RicePouringStudy(PipelineStudy):
         graph.append(Stage("nominal", self.stage_nominal, self._params(), local=False))
         graph += [Stage(f"mps_{v}", self.stage_mps(v), self._params(variant=v), ("nominal", f"head_{v}"))
                   for v in VARIANTS]
-        graph += [Stage("diagnostics", self.stage_diagnostics, self._params(),
+        graph += [Stage("diagnostics", self.stage_diagnostics, self._diagnostics_params(),
                         ("dataset", *(f"head_{v}" for v in VARIANTS))),
                   Stage("comparison", self.stage_comparison, self._params(), tuple(f"mps_{v}" for v in VARIANTS))]
         return graph

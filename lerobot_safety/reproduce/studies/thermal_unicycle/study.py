@@ -213,7 +213,7 @@ class ThermalUnicycleStudy(WorldModelStudy):
         wm_hj = self.world_model_stages()
         graph = [Stage("dataset", self.stage_dataset, self._params()), *wm_hj[:3],
                  Stage("nominal", self.stage_nominal, self._params(), local=False), *wm_hj[3:]]
-        graph += [Stage("diagnostics", self.stage_diagnostics, self._params(), ("dataset", *wms)),
+        graph += [Stage("diagnostics", self.stage_diagnostics, self._diagnostics_params(), ("dataset", *wms)),
                   Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
                   Stage("mps", self.stage_mps, self._params(), ("nominal", "wm_mm", "hj_mm"))]
         return graph

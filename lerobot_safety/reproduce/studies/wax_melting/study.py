@@ -216,6 +216,6 @@ class WaxMeltingStudy(WorldModelStudy):
         wms = tuple(f"wm_{v}" for v in VARIANTS)
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
         return [Stage("dataset", self.stage_dataset, self._params()), *self.world_model_stages(),
-                Stage("diagnostics", self.stage_diagnostics, self._params(), ("dataset", *wms)),
+                Stage("diagnostics", self.stage_diagnostics, self._diagnostics_params(), ("dataset", *wms)),
                 Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
                 Stage("must_hold", self.stage_must_hold, self._params(), ("diagnostics", "closed_loop"))]
