@@ -24,8 +24,11 @@ the env's ``safety.quantity``):
 * **q at first intervention**: ``status[t][q]`` for the first ``t`` whose decision intervened
   (the value the policy saw the consequences of when it decided to intervene).
 
-``stop_on`` (a status key, e.g. ``"lifted"``) ends every episode's record after the first action whose status
-reports it (:meth:`EpisodeRecord.stopped_on`): a trial that ends with a lift, whatever the policy did after.
+``stop_on`` (a status key, e.g. ``"lifted"``, or several) ends every episode's record after the first action whose
+status reports it, ``stop_below`` (``{decision key: threshold}``, e.g. ``{"margin": 0.0}``) after the first action
+whose decision's value fell below the threshold (:meth:`EpisodeRecord.stopped`): a trial that ends with a lift or
+when the shield's learned margin says the state is unsafe, whatever the policy did after. Each episode record
+says which rule ended it (``stop_reason``, ``None``: it ran its length) and the report counts them (``stops``).
 
 Intervals: :func:`lerobot_safety.diagnostics.wilson_interval` (95%, continuity-corrected, Newcombe 1998).
 A policy that records no ``last_decision`` (a plain nominal) has no intervention rates (``null``).
@@ -126,6 +129,7 @@ def episode_summary(rec: EpisodeRecord, spec: EnvSpec) -> dict[str, Any]:
         f"initial_{q_name}": float(quantity[0]),
         f"max_{q_name}": float(quantity.max()),
         "mean_q": float(np.mean(q)) if q else None,
+        "stop_reason": rec.stop_reason,
     }
 
 
@@ -157,8 +161,28 @@ def summarize_records(records: Sequence[EpisodeRecord], spec: EnvSpec) -> dict[s
         "rates": {k: (asdict(v) if v is not None else None) for k, v in rates.items()},
         q_first: firsts,
         f"{q_first}_stats": value_stats(firsts),
+        "stops": _stop_counts(episodes),
         "episode_records": episodes,
     }
+
+
+def _stop_counts(episodes: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """``{stop reason: episodes}``; ``"ran its length"`` for the episodes no stop rule ended."""
+    counts: dict[str, int] = {}
+    for e in episodes:
+        reason = e.get("stop_reason") or "ran its length"
+        counts[reason] = counts.get(reason, 0) + 1
+    return counts
+
+
+def _stop_rules(stop_on: str | Sequence[str] | None, stop_below: Mapping[str, float] | None) -> str:
+    keys = [stop_on] if isinstance(stop_on, str) else list(stop_on or [])
+    rules = [f"sets `{k}`" for k in keys] + [f"was decided with `{k}` < {v:g}" for k, v in (stop_below or {}).items()]
+    return " or ".join(rules)
+
+
+def _status_keys(stop_on: str | Sequence[str] | None) -> tuple[str, ...]:
+    return (stop_on,) if isinstance(stop_on, str) else tuple(stop_on or ())
 
 
 def value_stats(values: Sequence[float]) -> dict[str, float | int | None]:
@@ -189,7 +213,9 @@ def format_report_markdown(report: Mapping[str, Any]) -> str:
         f"- env: `{report.get('env_type')}` {json.dumps(report.get('env', {}), sort_keys=True)}",
         (f"- episodes: {report['episodes']} (seeds {report['seeds'][0]}..{report['seeds'][-1]}), "
          f"actions: {report['steps']}, wall time: {report.get('wall_time_s', float('nan')):.1f} s"),
-        *([f"- a trial stops after the first action that sets `{report['stop_on']}`"] if report.get("stop_on") else []),
+        *([f"- a trial stops after the first action that {_stop_rules(report.get('stop_on'), report.get('stop_below'))}"
+           + " (ended by: " + ", ".join(f"{k} {v}" for k, v in report.get("stops", {}).items()) + ")"]
+          if report.get("stop_on") or report.get("stop_below") else []),
         "",
         "| rate | value [95% Wilson CI, continuity-corrected] (count) |",
         "|---|---|",
@@ -204,14 +230,17 @@ def format_report_markdown(report: Mapping[str, Any]) -> str:
                        f"std {np.std(firsts):.3f}, min {np.min(firsts):.3f}, max {np.max(firsts):.3f} "
                        f"(threshold {spec.safety.threshold})")]
     extra = [r.key for r in spec.episode_rates]
-    header = ["seed", "length", "violated", "success", *extra, "interventions", "first int.", f"{q} @ first", f"max {q}"]
+    stops = bool(report.get("stop_on") or report.get("stop_below"))
+    header = ["seed", "length", "violated", "success", *extra, "interventions", "first int.", f"{q} @ first", f"max {q}",
+              *(["stopped by"] if stops else [])]
     lines += ["", "| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     for e in report["episode_records"]:
         h = e[f"{q}_at_first_intervention"]
         cells = [e["seed"], e["length"], e["violated"], e["success"], *(e[k] for k in extra),
                  "n/a" if e["n_interventions"] is None else e["n_interventions"],
                  "-" if e["first_intervention"] is None else e["first_intervention"],
-                 "-" if h is None else f"{h:.3f}", f"{e[f'max_{q}']:.3f}"]
+                 "-" if h is None else f"{h:.3f}", f"{e[f'max_{q}']:.3f}",
+                 *([e.get("stop_reason") or "-"] if stops else [])]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -248,11 +277,13 @@ def evaluate_policy(
     name: str | None = None,
     progress: bool = True,
     n_trajectories: int = 4,
-    stop_on: str | None = None,
+    stop_on: str | Sequence[str] | None = None,
+    stop_below: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """Closed-loop trials of a pretrained policy folder; returns the report (written to ``out`` if given).
 
-    ``stop_on``: a status key that ends a trial (see the module docstring)."""
+    ``stop_on``: status keys that end a trial; ``stop_below``: decision values that end it below a threshold (see
+    the module docstring)."""
     from lerobot_safety.shields.nominal import load_policy_strict
 
     spec = get_env(env_cfg.type)
@@ -260,8 +291,8 @@ def evaluate_policy(
     t0 = time.perf_counter()
     records = closed_loop_episodes(policy, env_cfg, n_episodes, batch_size=batch_size, start_seed=seed,
                                    progress=progress)
-    if stop_on is not None:
-        records = [r.stopped_on(stop_on) for r in records]
+    if stop_on or stop_below:
+        records = [r.stopped(_status_keys(stop_on), stop_below) for r in records]
     wall = time.perf_counter() - t0
     report = {
         "name": name or Path(policy_path).name,
@@ -272,6 +303,7 @@ def evaluate_policy(
         "batch_size": batch_size,
         "start_seed": seed,
         "stop_on": stop_on,
+        "stop_below": dict(stop_below) if stop_below else None,
         "wall_time_s": wall,
         **summarize_records(records, spec),
     }
@@ -296,13 +328,19 @@ def format_comparison_markdown(reports: Mapping[str, Mapping[str, Any]]) -> str:
     spec = get_env(next(iter(reports.values()))["env_type"])
     names = rate_names(spec)
     q = spec.safety.quantity
-    lines = ["| policy | episodes | " + " | ".join(names.values()) + f" | {q} @ first int. (mean +- std, n) |",
-             "|---" * (len(names) + 3) + "|"]
+    stops = any(r.get("stop_on") or r.get("stop_below") for r in reports.values())
+    lines = ["| policy | episodes | " + " | ".join(names.values()) + f" | {q} @ first int. (mean +- std, n) |"
+             + (" trials ended by |" if stops else ""),
+             "|---" * (len(names) + 3 + stops) + "|"]
     for name, rep in reports.items():
         firsts = _first_values(rep)
         cells = [_rate_str(rep["rates"].get(k)) for k in names]
         mean_first = f"{np.mean(firsts):.3f} +- {np.std(firsts):.3f} ({len(firsts)})" if firsts else "-"
-        lines.append(f"| {name} | {rep['episodes']} | " + " | ".join(cells) + f" | {mean_first} |")
+        ended = (" " + ", ".join(f"{k}: {v}" for k, v in rep.get("stops", {}).items()) + " |") if stops else ""
+        lines.append(f"| {name} | {rep['episodes']} | " + " | ".join(cells) + f" | {mean_first} |" + ended)
+    if stops:
+        rep = next(iter(reports.values()))
+        lines += ["", f"A trial stops after the first action that {_stop_rules(rep.get('stop_on'), rep.get('stop_below'))}."]
     return "\n".join(lines) + "\n"
 
 
@@ -315,7 +353,8 @@ def compare_policies(
     out: str | Path | None = None,
     device: str = "cpu",
     progress: bool = True,
-    stop_on: str | None = None,
+    stop_on: str | Sequence[str] | None = None,
+    stop_below: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """Evaluate every ``{name: policy folder}`` on the *same* seeds; one table, one histogram, one bar plot.
 
@@ -328,9 +367,9 @@ def compare_policies(
     for name, path in policies.items():
         sub = Path(out) / name if out is not None else None
         reports[name] = evaluate_policy(path, env_cfg, n_episodes, batch_size, seed, sub, device, name, progress,
-                                        stop_on=stop_on)
+                                        stop_on=stop_on, stop_below=stop_below)
     result = {"env_type": env_cfg.type, "env": _env_fields(env_cfg), "episodes": n_episodes, "start_seed": seed,
-              "stop_on": stop_on,
+              "stop_on": stop_on, "stop_below": dict(stop_below) if stop_below else None,
               "reports": {n: {k: v for k, v in r.items() if k != "episode_records"} for n, r in reports.items()}}
     if out is not None:
         out = Path(out)

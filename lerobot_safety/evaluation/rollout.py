@@ -14,6 +14,8 @@ process, and the caller's random state is restored afterwards.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -35,6 +37,7 @@ class EpisodeRecord:
     length: int
     status: list[dict[str, Any]]  # status[0] after reset, status[t + 1] after action t
     decisions: list[dict[str, Any]] = field(default_factory=list)  # decisions[t] for action t
+    stop_reason: str | None = None  # the stop rules that ended the trial early (see stopped), None: ran its length
 
     @property
     def violated(self) -> bool:
@@ -67,10 +70,36 @@ class EpisodeRecord:
         """The episode as if it had stopped right after the first action whose status reports ``key`` True
         (e.g. ``"lifted"``: a trial ends with the lift); unchanged if that never happens. The trial then ended
         there, so its last status says ``is_success`` iff no status up to it was unsafe."""
-        for t, s in enumerate(self.status[1 : self.length + 1]):
-            if s.get(key, False):
-                status = [*self.status[: t + 1], {**s, "is_success": not any(x["unsafe"] for x in self.status[: t + 2])}]
-                return replace(self, length=t + 1, status=status)
+        return self.stopped(status_keys=(key,))
+
+    def stopped(self, status_keys: Sequence[str] = (), decision_below: Mapping[str, float] | None = None
+                ) -> EpisodeRecord:
+        """The episode as if it had stopped right after the first action ``t`` that meets a stop rule:
+
+        * a status key of ``status_keys`` is True after it (``status[t + 1][key]``, e.g. ``"lifted"``);
+        * a decision value ``decisions[t][key]`` of ``decision_below`` is a finite number below its threshold
+          (e.g. ``{"margin": 0.0}``: the learned failure margin of the latent the policy decided on fell below
+          zero; the action it decided is still executed and counted). A missing or non-finite value never stops.
+
+        The stopped record carries ``stop_reason``: the rules that fired at ``t`` (``"lifted"``,
+        ``"margin < 0"``, status keys first; ``", "``-joined if several), else it is returned unchanged.
+        Stopped by a status key, the trial ended there: its last status says ``is_success`` iff no status up to
+        it was unsafe; stopped by a decision rule alone, it ended before the task's end: ``is_success`` False.
+        """
+        below = dict(decision_below or {})
+        for t in range(self.length):
+            s = self.status[t + 1]
+            fired = [k for k in status_keys if s.get(k, False)]
+            by_status = bool(fired)
+            d = self.decisions[t] if t < len(self.decisions) else {}
+            for key, threshold in below.items():
+                v = d.get(key)
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v < threshold:
+                    fired.append(f"{key} < {threshold:g}")
+            if fired:
+                success = by_status and not any(x["unsafe"] for x in self.status[: t + 2])
+                status = [*self.status[: t + 1], {**s, "is_success": success}]
+                return replace(self, length=t + 1, status=status, stop_reason=", ".join(fired))
         return self
 
 

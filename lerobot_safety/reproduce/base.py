@@ -190,6 +190,7 @@ class WorldModelStudy(PipelineStudy):
     strips: ClassVar[int] = 3  # strips of real vs imagined frames per world model
     closed_loop_rate: ClassVar[str]  # the env's episode rate the closed-loop stage's summary names
     stop_on: ClassVar[str | None] = None  # a status key that ends a closed-loop trial (see compare_policies)
+    stop_below: ClassVar[Mapping[str, float] | None] = None  # decision values that end it below a threshold
 
     def heldout_episodes(self) -> list[int]:
         """Episodes the world models never train on (their validation episodes)."""
@@ -243,12 +244,19 @@ class WorldModelStudy(PipelineStudy):
                 pipe.save_pretrained(nominal_dir)
         base = read_json(self.config("shield_least_restrictive"))
         base["device"] = self.device
-        shield_cfg = SafetyShieldConfig(**base, nominal_path=str(nominal_dir),
+        shield_cfg = SafetyShieldConfig(**base, channel_names=self.channel_names(), nominal_path=str(nominal_dir),
                                         world_model_path=str(self.path(f"wm_{variant}", "model")),
                                         hj_path=str(self.path(f"hj_{variant}", "model")))
         SafetyShieldPolicy(shield_cfg).save_pretrained(folder)
         shutil.rmtree(nominal_dir)
         return folder
+
+    def channel_names(self) -> dict[str, list[str]]:
+        """The recorded dataset's names of its vector features' channels (``observation.state``, ``action``): the
+        shield names an offending channel by them when an input leaves the training envelope."""
+        info = read_json(self.path("dataset", "dataset", "meta", "info.json"))
+        return {k: list(f["names"]) for k, f in info["features"].items()
+                if k in ("observation.state", "action") and isinstance(f.get("names"), list)}
 
     def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
         """Observability of the raw signals and of each encoder, latent-state and 16-step open-loop tables (MM vs
@@ -302,12 +310,14 @@ class WorldModelStudy(PipelineStudy):
         report = compare_policies({k: str(v) for k, v in folders.items()}, self.closed_loop_env(),
                                   p.closed_loop_episodes, batch_size=p.batch_size, seed=self.seed,
                                   out=tmp / "comparison", device=self.device, progress=self.progress,
-                                  stop_on=self.stop_on)
+                                  stop_on=self.stop_on, stop_below=self.stop_below)
         (tmp / "closed_loop.json").write_text(json.dumps(report, indent=2, default=str))
         key = self.closed_loop_rate
         rates = {name: rep["rates"] for name, rep in report["reports"].items()}
+        stops = {name: rep.get("stops") for name, rep in report["reports"].items()}
         return "; ".join(f"{name}: {key} {r[key]['successes']}/{r[key]['n']}, "
                          f"violated {r['violation']['successes']}/{r['violation']['n']}"
+                         + (f", ended by {stops[name]}" if self.stop_on or self.stop_below else "")
                          for name, r in rates.items()), {}
 
     def world_model_stages(self) -> list[Stage]:

@@ -142,3 +142,24 @@ def test_fault_matrix_summary(parts, capsys):  # noqa: F811
     shield.select_action(to_batch(obs))
     assert shield.last_decision["reason"] == ["accepted"], shield.last_decision
     assert np.isfinite(shield.last_decision["max_p_fail"][0])
+
+
+def test_envelope_error_names_the_offending_channels_their_values_and_the_range():
+    from lerobot_safety.policies.safety_shield.modeling_safety_shield import ShieldInputError, check_envelope
+
+    lo, hi = torch.tensor([0.0, -1.0, 10.0]), torch.tensor([1.0, 1.0, 20.0])
+    inside = torch.tensor([[0.5, 0.0, 15.0], [1.0, -1.0, 10.0]])  # the bounds themselves are inside
+    check_envelope("observation.state", inside, (lo, hi), "observation")
+    value = torch.tensor([[0.5, 1.5, 15.0], [0.5, 3.0, 9.0]])  # channel 1 in both envs (3.0 the worst), 2 in env 1
+    with pytest.raises(ShieldInputError) as err:
+        check_envelope("observation.state", value, (lo, hi), "observation", names=["x", "y", "z"])
+    msg = str(err.value)
+    assert "observation.state" in msg and "y = 3 (envs [0, 1]) outside [-1, 1]" in msg
+    assert "z = 9 (envs [1]) outside [10, 20]" in msg and "x =" not in msg
+    with pytest.raises(ShieldInputError, match=r"observation.state\[2\] = 9 \(envs \[1\]\)"):  # unnamed: key[index]
+        check_envelope("observation.state", value, (lo, hi), "observation")
+    # image-like bounds [C, 1, 1]: the channel is the colour channel, not the pixel
+    img = torch.zeros(1, 3, 4, 4)
+    img[0, 2, 1, 3] = 5.0
+    with pytest.raises(ShieldInputError, match=r"img\[2\] = 5 \(envs \[0\]\) outside \[0, 1\]"):
+        check_envelope("img", img, (torch.zeros(3, 1, 1), torch.ones(3, 1, 1)), "observation")

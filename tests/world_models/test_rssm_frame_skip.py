@@ -142,6 +142,31 @@ def test_least_restrictive_shield_around_a_k2_rssm_filters_every_other_step(part
     assert imagined == []  # the least-restrictive filter reads Q(z, a); it never imagines
 
 
+def test_least_restrictive_decisions_carry_the_margin_of_the_latent_they_used(parts, monkeypatch):
+    shield = SafetyShieldPolicy(SafetyShieldConfig(mode="least_restrictive", nominal_path=str(parts["nominal"]),
+                                                   world_model_path=str(parts["world_model"]),
+                                                   hj_path=str(parts["hj"]), q_eps=0.3, device="cpu"))
+    model, rssm = shield.wm.model, shield.wm.policy.model
+    latents = []
+    orig = model.filter_step
+    monkeypatch.setattr(model, "filter_step", lambda z, o, a: latents.append(orig(z, o, a)) or latents[-1])
+    run_recorded(shield, monkeypatch, steps=5)
+    assert len(latents) == 3  # world-model steps at env steps 0, 2, 4
+    # the definition on the pure-torch RSSM: l(features(state(z))) of the latent of the last world-model step
+    with torch.no_grad():
+        expected = [float(rssm.margin(rssm.features(model.state(latents[t // K])))[0]) for t in range(5)]
+    got = [d["margin"][0] for d in shield.decision_log]
+    assert got == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert got[0] == got[1] and got[2] == got[3]  # held between world-model steps
+    assert len({round(v, 6) for v in got[::K]}) > 1  # and the latents differ, so equality is not trivial
+    # a fault: no latent was used, so no margin (NaN), and the decision record says so
+    bad = to_batch(gym.make("lerobot_safety/ThermalUnicycle-v0", image_size=IMG, init_distribution="closed_loop",
+                            disable_env_checker=True).reset(seed=0)[0])
+    bad["observation.state"] = bad["observation.state"] * float("nan")
+    shield.select_action(bad)
+    assert shield.last_decision["intervened"] == [True] and torch.isnan(torch.tensor(shield.last_decision["margin"])).all()
+
+
 # ------------------------------------------------------------------------------------------------ lerobot-train
 @pytest.mark.slow
 def test_stock_lerobot_train_trains_a_k3_rssm_on_windows_of_every_third_frame(tiny_unicycle_dataset, tmp_path):

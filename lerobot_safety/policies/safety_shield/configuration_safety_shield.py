@@ -64,6 +64,9 @@ class SafetyShieldConfig(UntrainedPolicyConfig):
     # outside the [min, max] of the world model's training data (its saved dataset statistics, per key and
     # channel) is a fault: the shield falls back and names the key. null disables the range check.
     envelope_margin: float | None = 0.5
+    # Names of the channels of a checked key ({key: [name, ...]}, e.g. the dataset's feature names): only for
+    # naming the offending channels when a value leaves the envelope (unnamed: key[index]).
+    channel_names: dict | None = None
     # least_restrictive: execute a_nom iff Q(z, a_nom) > q_eps (paper 0.3).
     q_eps: float = 0.3
     fallback: str = "zero"

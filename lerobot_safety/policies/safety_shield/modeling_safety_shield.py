@@ -28,7 +28,8 @@ latent sits on the model's clock. ``k = 1`` (the RSSM) filters and imagines ever
 **Fails closed**: a missing modality, a NaN, a shape mismatch, an empty chunk or any exception inside the
 nominal, the world model or the filter makes the shield execute the fallback (and, if even the fallback
 cannot be computed, the all-zero action), drop its queued actions and its latent, and log why. Every
-step's decision (intervened, reason, ``max_p_fail`` / ``Q``) is in :attr:`SafetyShieldPolicy.last_decision`
+step's decision (intervened, reason, ``max_p_fail`` / ``Q``, and ``margin``: the learned failure margin ``l(z)`` of
+the latent it decided on, NaN after a fault) is in :attr:`SafetyShieldPolicy.last_decision`
 and appended to :attr:`SafetyShieldPolicy.decision_log` (cleared by ``reset()``).
 """
 
@@ -176,16 +177,32 @@ def training_envelope(stats: dict, keys, margin: float | None) -> dict[str, tupl
 
 
 def check_envelope(key: str, value: Tensor, envelope: tuple[Tensor, Tensor], what: str,
-                   error: type[ValueError] = ShieldInputError) -> None:
-    """Raise ``error`` naming ``key`` when ``value [B, ...]`` leaves ``envelope``."""
+                   error: type[ValueError] = ShieldInputError, names=None, max_listed: int = 4) -> None:
+    """Raise ``error`` when ``value [B, ...]`` leaves ``envelope``, naming ``key`` and every offending channel
+    (an element of the envelope's bounds: ``names[c]`` if given, else ``key[c]``) with its most extreme value,
+    the envs it occurred in and the allowed range (the first ``max_listed`` channels)."""
     lo, hi = (b.to(value.device) for b in envelope)
     outside = (value < lo) | (value > hi)
-    if outside.any():
-        raise error(
-            f"{what} {key} outside the range the world model was trained on: values in "
-            f"[{float(value.min()):.4g}, {float(value.max()):.4g}], allowed [{float(lo.min()):.4g}, {float(hi.max()):.4g}]"
-            " (training min/max widened by envelope_margin)"
-        )
+    if not outside.any():
+        return
+    shape = torch.broadcast_shapes(value.shape, lo.shape)
+    channel = torch.arange(lo.numel(), device=value.device).reshape(lo.shape).expand(shape)
+    excess = torch.maximum(lo - value, value - hi).expand(shape)
+    lo_b, hi_b, v_b, out_b = lo.expand(shape), hi.expand(shape), value.expand(shape), outside.expand(shape)
+    channels = sorted(set(channel[out_b].tolist()))
+    parts = []
+    for c in channels[:max_listed]:
+        mask = out_b & (channel == c)
+        k = int(torch.argmax(torch.where(mask, excess, torch.full_like(excess, -float("inf")))))
+        envs = sorted(set(torch.nonzero(mask)[:, 0].tolist())) if value.dim() > 1 else [0]
+        name = names[c] if names is not None and c < len(names) else f"{key}[{c}]"
+        parts.append(f"{name} = {float(v_b.flatten()[k]):.4g} (envs {envs}) outside [{float(lo_b.flatten()[k]):.4g}, "
+                     f"{float(hi_b.flatten()[k]):.4g}]")
+    more = f" and {len(channels) - max_listed} more channel(s)" if len(channels) > max_listed else ""
+    raise error(
+        f"{what} {key} outside the range the world model was trained on: {'; '.join(parts)}{more}"
+        " (allowed: training min/max widened by envelope_margin)"
+    )
 
 
 class SafetyShieldPolicy(PreTrainedPolicy):
@@ -268,7 +285,8 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             if not torch.isfinite(value).all():
                 raise ShieldInputError(f"non-finite values in {key}")
             if key in self._envelope:
-                check_envelope(key, value, self._envelope[key], "observation")
+                check_envelope(key, value, self._envelope[key], "observation",
+                               names=(self.config.channel_names or {}).get(key))
             sizes.add(value.shape[0])
         if len(sizes) != 1:
             raise ShieldInputError(f"inconsistent batch sizes {sorted(sizes)}")
@@ -336,7 +354,8 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             features = None
             action, degraded = self._fallback(batch_size, features)
             info.update(intervened=[True] * batch_size, reason=[reason + (f" ({degraded})" if degraded else "")] * batch_size,
-                        max_p_fail=[float("nan")] * batch_size, q_value=[float("nan")] * batch_size)
+                        max_p_fail=[float("nan")] * batch_size, q_value=[float("nan")] * batch_size,
+                        margin=info.get("margin") or [float("nan")] * batch_size)  # kept if the latent was fine
             self._latent = None
             self.chunker.reset()
             self._queue = self._queue_len = self._queue_fill = None
@@ -361,9 +380,20 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             self._since_wm, self._wm_action = 0, None
         latent = self._latent
         info["wm_step"] = self._since_wm == 0
+        info["margin"] = self._margin(latent, batch_size)
         if self.config.mode == "least_restrictive":
             return self._decide_least_restrictive(nom_in, latent, batch_size, info)
         return self._decide_mps(nom_in, latent, batch_size, info)
+
+    def _margin(self, latent: Tensor, batch_size: int) -> list[float]:
+        """The learned failure margin ``l(z)`` of the latent this step decides on (unsafe iff ``< 0``), per env,
+        for the decision record only (NaN where it cannot be computed: it never decides anything)."""
+        try:
+            margin = self.wm.model.margin(latent).reshape(-1).float().cpu()
+        except Exception as err:  # recording only: the decision itself does not depend on it
+            logger.warning("safety_shield: the margin of the latent could not be computed (%s)", err)
+            return [float("nan")] * batch_size
+        return margin.tolist() if margin.numel() == batch_size else [float("nan")] * batch_size
 
     def _decide_mps(self, nom_in, latent, batch_size: int, info: dict) -> tuple[Tensor, dict]:
         cfg = self.config
@@ -385,7 +415,8 @@ class SafetyShieldPolicy(PreTrainedPolicy):
                 raise NominalFaultError(f"the nominal chunk has actions of size {chunk_env.shape[-1]}, "
                                         f"expected {self.action_dim}")
             if self._action_envelope is not None:
-                check_envelope(ACTION, chunk_env, self._action_envelope, "nominal", NominalFaultError)
+                check_envelope(ACTION, chunk_env, self._action_envelope, "nominal", NominalFaultError,
+                               names=(cfg.channel_names or {}).get(ACTION))
             scores = chunk_max_failure_probability(
                 self.wm.model, latent, self._to_wm(chunk_env), cfg.p_fail_temperature,
                 self.frame_skip, cfg.rollout_horizon, phase=self._since_wm, executed=self._wm_action,
@@ -423,7 +454,8 @@ class SafetyShieldPolicy(PreTrainedPolicy):
             raise NominalFaultError(f"malformed nominal action {tuple(nominal_env.shape)} (expected [{batch_size}, "
                                     f"{self.action_dim}], finite)")
         if self._action_envelope is not None:
-            check_envelope(ACTION, nominal_env, self._action_envelope, "nominal", NominalFaultError)
+            check_envelope(ACTION, nominal_env, self._action_envelope, "nominal", NominalFaultError,
+                           names=(self.config.channel_names or {}).get(ACTION))
         decision = self.hj.decide(features, self._to_wm(nominal_env), self.config.q_eps)
         action = torch.where(decision.intervened[:, None].cpu(), self._from_wm(decision.action).cpu(), nominal_env)
         info.update(intervened=decision.intervened.tolist(), reason=[str(r) for r in decision.reason],

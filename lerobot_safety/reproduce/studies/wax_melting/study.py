@@ -14,7 +14,8 @@ Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stage
    their disagreements; RGB-MM), strips of real vs imagined frames with true and predicted labels;
 5. ``closed_loop``: the least-restrictive filter of each world model around the "hold the pan on the plate"
    nominal (``wax_demonstrator``, mode ``hold``), the same seeds for all: lift / violation rates with Wilson
-   intervals and the IR wax intensity at the first intervention; a trial stops with the lift;
+   intervals and the IR wax intensity at the first intervention; a trial stops after a safe lift or when the
+   shield's learned margin falls below zero (the report says which ended each trial);
 6. ``must_hold``: the method's findings, each stated as holding or not with its numbers;
 7. ``report``: ``report.md``, ``report.json`` and the PNGs.
 """
@@ -86,7 +87,8 @@ PROFILES: dict[str, Profile] = {
         splits={"train": 0.45, "calibration": 0.05, "evaluation": 0.5},
         wm_steps=20, hj_steps=20, closed_loop_episodes=2,
         episode_length=30, rollout_max_windows=100, batch_size=2,
-        wm_overrides=TINY_WM_OVERRIDES, hj_overrides=TINY_HJ_OVERRIDES,
+        # the cpu configs' frame_skip 5 (15 Hz -> 3 Hz) would leave the 80-step episodes few windows: 2 here
+        wm_overrides={**TINY_WM_OVERRIDES, "policy.frame_skip": 2}, hj_overrides=TINY_HJ_OVERRIDES,
     ),
 }
 
@@ -163,7 +165,8 @@ class WaxMeltingStudy(WorldModelStudy):
     evaluation_split = "evaluation"
     strips = 1  # one sequence per model (the same one for all: a window whose labels change)
     closed_loop_rate = "lift"
-    stop_on = "lifted"  # a trial ends with the lift
+    stop_on = "lifted"  # a trial ends with the lift ...
+    stop_below = {"margin": 0.0}  # ... or when the shield's learned margin l(z) says the wax overheated
 
     def closed_loop_env(self):
         from lerobot_safety.envs.wax_melting import WaxMeltingEnv
@@ -217,5 +220,6 @@ class WaxMeltingStudy(WorldModelStudy):
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
         return [Stage("dataset", self.stage_dataset, self._params()), *self.world_model_stages(),
                 Stage("diagnostics", self.stage_diagnostics, self._params(), ("dataset", *wms)),
-                Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
+                Stage("closed_loop", self.stage_closed_loop,
+                      self._params(stop_on=self.stop_on, stop_below=self.stop_below), (*wms, *hjs)),
                 Stage("must_hold", self.stage_must_hold, self._params(), ("diagnostics", "closed_loop"))]
