@@ -143,3 +143,32 @@ def test_rerun_skips_finished_stages(study):
     assert skipped >= {"dataset", "nominal", "diagnostics", "comparison",
                        *(f"{s}_{v}" for s in ("encoder", "wm", "head", "mps") for v in ("rgb", "rgbt"))}
     assert json.loads((out / "report.json").read_text())["results"] == before
+
+
+# ------------------------------------------------------------------------------------------------ the cpu profile
+def test_cpu_profile_nominal_and_closed_loop_fit_a_pour():
+    """The nominal keeps the method's chunking (16 predicted, 8 executed) and no pretrained backbone; a scripted
+    full-bottle pour spills well inside the closed-loop episodes; the operator's options are valid."""
+    import numpy as np
+
+    from lerobot_safety.envs.rice_pouring import RiceOperator, RicePouringGymEnv
+    from lerobot_safety.reproduce.studies.rice_pouring.study import CONFIGS, PROFILES
+
+    cpu = PROFILES["cpu"]
+    policy = json.loads((CONFIGS / "diffusion_nominal_cpu.json").read_text())["policy"]
+    assert (policy["horizon"], policy["n_action_steps"]) == (16, 8) and policy["pretrained_backbone_weights"] is None
+    # the learning-rate warm-up ends well before the training does
+    assert policy["scheduler_warmup_steps"] < cpu.nominal_steps / 4
+    RiceOperator(mode="operator", seed=0, **cpu.operator)  # raises on options it does not take
+    assert cpu.calibration_episodes >= 20 and cpu.max_steps >= 80
+    env = RicePouringGymEnv(image_size=16, init_distribution="closed_loop", episode_length=cpu.episode_length,
+                            fill="full")
+    obs, _ = env.reset(seed=0)
+    pour, first_spill = RiceOperator(mode="pour", seed=0), None
+    for t in range(cpu.episode_length):
+        obs, _, _, _, info = env.step(pour(obs["agent_pos"]).astype(np.float32))
+        if first_spill is None and info["spilled"]:
+            first_spill = t + 1
+    env.close()
+    # at the demonstrator's pace the spill comes before half the episode: room for a slower imitation
+    assert first_spill is not None and first_spill < cpu.episode_length / 2

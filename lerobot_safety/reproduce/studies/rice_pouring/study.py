@@ -46,12 +46,16 @@ DEMO_SEED = 5_000  # + seed: the nominal's demonstrations
 class Profile:
     """Sizes of one run (defaults: the ``cpu`` profile). ``vit``: raw ``safety_vit_wm`` policy fields on top of
     the shipped ``configs/vit_wm_<wm_profile>.json`` (the cpu profile: the type's ``CPU_PROFILE``);
-    ``*_overrides``: extra ``lerobot-train`` arguments. ``eval_episodes`` per fill and model."""
+    ``*_overrides``: extra ``lerobot-train`` arguments. ``eval_episodes`` per fill and model. ``operator``: options
+    of the data's ``operator`` demonstrator (:class:`~lerobot_safety.envs.rice_pouring.RiceOperator`, e.g.
+    ``past_prob``: how many episodes tilt past the pour angle). ``episode_length``: closed-loop episodes
+    (calibration and evaluation) of the nominal, long enough for its pour to reach the spill."""
 
     name: str
     image_size: int = 32
     episodes: int = 100
     max_steps: int = 80
+    operator: dict[str, Any] = field(default_factory=dict)
     workers: int = 2
     wm_profile: str = "cpu"
     vit: dict[str, Any] = field(default_factory=dict)
@@ -82,7 +86,10 @@ def _cpu_vit() -> dict[str, Any]:
 _TINY_TRAIN = {"batch_size": 4, "log_freq": 5, "num_workers": 0}
 
 PROFILES: dict[str, Profile] = {
-    "cpu": Profile(name="cpu", vit=_cpu_vit()),
+    # the operator tilts past the pour angle in 85% of the episodes (full bottles spill, empty ones do not) and
+    # the closed loop runs 120 steps: the nominal's pour reaches the spill well before that
+    "cpu": Profile(name="cpu", vit=_cpu_vit(), max_steps=100, operator={"past_prob": 0.85}, episode_length=120,
+                   calibration_episodes=24),
     # METHOD.md: 650 demonstrations, DINO-style pretrained encoders (DINOv2-small stands in for DINOv3-S and
     # AnyTouch 2; loaded from the Hub or a local folder), 20k iterations, n = 50 calibration failures
     "paper": Profile(
@@ -214,7 +221,7 @@ class RicePouringStudy(PipelineStudy):
         p = self.profile
         root = record_dataset(env="rice_pouring", episodes=p.episodes, root=tmp / "dataset", seed=self.seed,
                               image_size=p.image_size, max_steps=p.max_steps, workers=p.workers,
-                              progress=self.progress)
+                              options=p.operator, progress=self.progress)
         splits = split_episodes(range(p.episodes), SPLITS, seed=self.seed)
         save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset")
         s = summarize_dataset(root)
