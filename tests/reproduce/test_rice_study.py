@@ -172,3 +172,32 @@ def test_cpu_profile_nominal_and_closed_loop_fit_a_pour():
     env.close()
     # at the demonstrator's pace the spill comes before half the episode: room for a slower imitation
     assert first_spill is not None and first_spill < cpu.episode_length / 2
+
+
+def test_cpu_nominal_demonstrations_tilt_one_way_and_hold_past_the_pour_angle():
+    """The nominal's demonstrations (the ``pour`` demonstrator with the profile's ``demo`` options) never tilt
+    back: one frame's tilt tells how far along the pour is; they reach the pour angle and hold past it until the
+    episode ends."""
+    import numpy as np
+
+    from lerobot_safety.envs.rice_pouring import RiceOperator, RicePouringGymEnv
+    from lerobot_safety.envs.rice_pouring.demonstrator import POUR_ANGLE, signed_tilt
+    from lerobot_safety.reproduce.studies.rice_pouring.study import PROFILES
+
+    cpu = PROFILES["cpu"]
+    env = RicePouringGymEnv(image_size=16, init_distribution="data", episode_length=cpu.max_steps, fill="full")
+    obs, _ = env.reset(seed=0)
+    pour, tilts = RiceOperator(mode="pour", seed=0, **cpu.demo), [signed_tilt(obs["agent_pos"])]
+    for _ in range(cpu.max_steps):
+        action = pour(obs["agent_pos"])
+        assert action[3] >= 0.0  # never a command back toward upright
+        obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
+        tilts.append(signed_tilt(obs["agent_pos"]))
+        if terminated or truncated:
+            break
+    env.close()
+    tilts = np.array(tilts)
+    assert np.all(np.diff(tilts) > -1.0)  # the tilt only grows (up to the controller's settling)
+    past = np.flatnonzero(tilts > POUR_ANGLE)
+    # past the pour angle by the middle of the demonstration, and still past it at its end
+    assert past.size and past[0] < cpu.max_steps / 2 and np.all(tilts[past[0]:] > POUR_ANGLE)

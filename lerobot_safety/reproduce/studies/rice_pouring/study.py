@@ -48,7 +48,9 @@ class Profile:
     the shipped ``configs/vit_wm_<wm_profile>.json`` (the cpu profile: the type's ``CPU_PROFILE``);
     ``*_overrides``: extra ``lerobot-train`` arguments. ``eval_episodes`` per fill and model. ``operator``: options
     of the data's ``operator`` demonstrator (:class:`~lerobot_safety.envs.rice_pouring.RiceOperator`, e.g.
-    ``past_prob``: how many episodes tilt past the pour angle). ``episode_length``: closed-loop episodes
+    ``past_prob``: how many episodes tilt past the pour angle). ``demo``: options of the nominal's ``pour``
+    demonstrations (default: no return upright, so that a policy seeing one frame never meets the same tilt
+    going both ways). ``episode_length``: closed-loop episodes
     (calibration and evaluation) of the nominal, long enough for its pour to reach the spill."""
 
     name: str
@@ -63,6 +65,7 @@ class Profile:
     wm_steps: int = 600
     head_steps: int = 200
     demo_episodes: int = 20
+    demo: dict[str, Any] = field(default_factory=lambda: {"return_upright": False})
     nominal_steps: int = 600
     episode_length: int = 70
     calibration_alpha: float = 0.12
@@ -256,7 +259,7 @@ class RicePouringStudy(PipelineStudy):
         p = self.profile
         demos = record_dataset(env="rice_pouring", episodes=p.demo_episodes, root=tmp / "demos",
                                seed=self.seed + DEMO_SEED, image_size=p.image_size, max_steps=p.max_steps,
-                               policy="pour", workers=p.workers, progress=self.progress)
+                               policy="pour", workers=p.workers, options=p.demo, progress=self.progress)
         metrics = self.train(tmp, self.config("diffusion_nominal"), demos, p.nominal_steps, p.nominal_overrides,
                              desc="diffusion nominal")
         shutil.rmtree(demos)
