@@ -220,7 +220,7 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
         return loss, grad
 
     res = scipy.optimize.minimize(objective, init, jac=True, method="L-BFGS-B",
-                                  options={"maxiter": max_iter, "gtol": 1e-7, "ftol": 1e-8})
+                                  options={"maxiter": max_iter, "gtol": 1e-7, "ftol": 1e-10})
     return res.x
 
 

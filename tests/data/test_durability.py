@@ -138,8 +138,15 @@ def test_ctrl_c_while_saving_completes_the_episode_then_stops(tmp_path, monkeypa
 
     monkeypatch.setattr(durability, "continue_in_new_files", interrupt_in_second_save)
     root = tmp_path / "ctrl_c"
-    with pytest.raises(KeyboardInterrupt):
-        record_dataset(episodes=5, root=root, progress=False, **SETTINGS)
+    # Ctrl-C must reach this process however the test runner left SIGINT (ignored, handled or blocked)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            record_dataset(episodes=5, root=root, progress=False, **SETTINGS)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     assert not durability.repair_dataset(root).repaired  # closed cleanly: nothing to repair
     assert summarize_dataset(root)["episodes"] == 2
     monkeypatch.setattr(durability, "continue_in_new_files", real)

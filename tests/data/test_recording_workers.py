@@ -163,13 +163,21 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT with its default disposition and unblocked, as in a terminal (an ignored
+    or blocked SIGINT of the test runner would otherwise be inherited)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="lists processes through Linux /proc")
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_killed_or_interrupted_recording_with_workers_leaves_no_process(tmp_path, sig):
     root = tmp_path / "killed"
     cmd = [cli("lerobot-safety"), "record", "--env", "thermal_unicycle", "--episodes", "400", "--root", str(root),
            "--seed", "1", "--image-size", "16", "--max-steps", "40", "--workers", "2"]
-    proc = subprocess.Popen(cmd, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 240
         while _committed(root) < 1:
