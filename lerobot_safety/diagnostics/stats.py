@@ -166,28 +166,17 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
 
 class _Standardized:
     """Features standardised with the (``weights``-weighted) mean and standard deviation of ``train`` rows
-    (constant features are only centred). The statistics are accumulated in float64; the standardised rows
-    keep the features' dtype (float32 in :func:`observability_probe`: the fits are memory-bound)."""
+    (constant features are only centred)."""
 
     def __init__(self, x: np.ndarray, train: np.ndarray, weights: np.ndarray | None = None):
         xt = x[train]
-        if weights is None:
-            self.mean = xt.mean(axis=0, dtype=np.float64)
-            dev = xt - self.mean.astype(xt.dtype)
-            var = np.mean(np.square(dev), axis=0, dtype=np.float64)
-        else:
-            w = np.asarray(weights, dtype=np.float64)
-            w = (w / w.sum()).astype(xt.dtype)
-            self.mean = (w @ xt).astype(np.float64)
-            dev = xt - self.mean.astype(xt.dtype)
-            var = (w @ np.square(dev)).astype(np.float64)
-        self.std = np.sqrt(var)
+        self.mean = np.average(xt, axis=0, weights=weights)
+        self.std = np.sqrt(np.average((xt - self.mean) ** 2, axis=0, weights=weights))
         self.std[self.std == 0.0] = 1.0
-        dev /= self.std.astype(xt.dtype)
-        self.train = dev
+        self.train = (xt - self.mean) / self.std
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return ((x - self.mean.astype(x.dtype)) / self.std.astype(x.dtype)).astype(x.dtype, copy=False)
+        return (x - self.mean) / self.std
 
 
 def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
@@ -195,8 +184,7 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
     """Fit ``p(y=1|x) = sigmoid(x @ w + b)``; returns ``theta = [w, b]``.
 
     Minimises the mean binary cross-entropy (nats) plus ``0.5 * l2 * ||w||^2`` (the bias is not
-    penalised) by full-batch L-BFGS (scipy, float64 parameters, loss and gradient; the two matrix
-    products in ``x``'s dtype, float32 in the probe), from ``init`` (a warm start,
+    penalised) by full-batch L-BFGS (scipy, float64, analytic gradient), from ``init`` (a warm start,
     e.g. the solution for a stronger penalty) or from ``w = 0``, ``b = logit(mean(y))``. The objective
     is strictly convex for ``l2 > 0``: the optimum is unique, and the result does not depend on the
     start beyond the solver tolerance. ``weights`` (e.g. bootstrap multiplicities) turn the mean BCE
@@ -211,11 +199,11 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         w = theta[:d]
-        z = (x @ w.astype(x.dtype)).astype(np.float64) + theta[d]  # the matrix products in x's dtype
+        z = x @ w + theta[d]
         loss = float(np.mean(wts * (np.logaddexp(0.0, z) - y * z))) + 0.5 * l2 * float(w @ w)
         r = wts * (_sigmoid(z) - y) / n
         grad = np.empty(d + 1)
-        grad[:d] = (x.T @ r.astype(x.dtype)).astype(np.float64) + l2 * w
+        grad[:d] = x.T @ r + l2 * w
         grad[d] = r.sum()
         return loss, grad
 
@@ -268,12 +256,13 @@ def _entropy_bits(p: np.ndarray) -> np.ndarray:
 
 
 def _check_probe_inputs(embeddings: Any, labels: Any, groups: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Validated ``(x float32 [N, D], y float64 {0, 1} [N], groups [N])``."""
+    """Validated ``(x float64 [N, D], y float64 {0, 1} [N], groups [N])``."""
     x = to_numpy(embeddings)
     if x.ndim != 2:
         raise ValueError(f"embeddings must have shape [N, D]; got shape {tuple(x.shape)}")
     if not np.issubdtype(x.dtype, np.number) or np.iscomplexobj(x):
         raise ValueError(f"embeddings must be real numbers; got dtype {x.dtype}")
+    x = x.astype(np.float64)
     y_arr = to_numpy(labels)
     g = to_numpy(groups)
     n = x.shape[0]
@@ -287,10 +276,6 @@ def _check_probe_inputs(embeddings: Any, labels: Any, groups: Any) -> tuple[np.n
     if not np.isfinite(x).all():
         n_bad = int((~np.isfinite(x)).any(axis=1).sum())
         raise ValueError(f"embeddings contain NaN or inf values (in {n_bad} of {n} samples)")
-    with np.errstate(over="ignore"):
-        x = x.astype(np.float32)  # the fits are memory-bound matrix products; losses and statistics stay float64
-    if not np.isfinite(x).all():
-        raise ValueError(f"embeddings exceed the float32 range (|x| > {np.finfo(np.float32).max:.3g}); rescale them")
     y = _as_binary(y_arr, "labels").astype(np.float64)
     if y.min() == y.max():
         raise ValueError(
@@ -351,7 +336,7 @@ def _cross_fit(
         return std, theta
 
     def logits(std: _Standardized, theta: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        return (std(x[idx]) @ theta[:-1].astype(x.dtype)).astype(np.float64) + theta[-1]
+        return std(x[idx]) @ theta[:-1] + theta[-1]
 
     # inner out-of-fold logits: inner[k, c] holds, on the rows of every fold j != k, the logits of the
     # probe fitted with penalty grid[c] on all folds except j and k

@@ -347,8 +347,7 @@ def test_probe_interval_is_the_basic_bootstrap_interval_without_refits():
     gen = np.random.default_rng(3)
     yf = y.astype(np.float64)
     fold = stats_mod._assign_folds(yf, groups, n_groups, 5, gen)[groups]
-    # the probe fits on float32 features (its matrix products are memory-bound)
-    base = stats_mod._cross_fit(x.astype(np.float32), yf, groups, fold, 5, L2_GRID, 500, (0.25, 100.0), True, 3)
+    base = stats_mod._cross_fit(x, yf, groups, fold, 5, L2_GRID, 500, (0.25, 100.0), True, 3)
     draw = gen.integers(0, n_groups, size=(4000, n_groups))
     per_group_nll = np.bincount(groups, weights=base.nll / math.log(2.0))
     cnt, pos = np.full(n_groups, per_group)[draw].sum(1), np.bincount(groups, weights=yf)[draw].sum(1)
@@ -390,8 +389,7 @@ def test_probe_result_fields_split_sizes_and_determinism():
     shuffled = observability_probe(x[perm], y[perm], groups[perm], seed=4, refits=3).to_dict()
     ref = res.to_dict()
     assert shuffled.pop("l2") == ref.pop("l2") and shuffled.pop("clipped") == ref.pop("clipped")
-    # (up to the float32 products' summation order and the solver's tolerance)
-    assert shuffled == pytest.approx(ref, rel=1e-4, abs=1e-5)
+    assert shuffled == pytest.approx(ref, rel=1e-5, abs=1e-6)
     # another seed -> another assignment of the trajectories to folds
     assert observability_probe(x, y, groups, seed=5, refits=3) != res
     # string group ids work as well
