@@ -66,12 +66,6 @@ class EpisodeRecord:
                 return t
         return None
 
-    def stopped_on(self, key: str) -> EpisodeRecord:
-        """The episode as if it had stopped right after the first action whose status reports ``key`` True
-        (e.g. ``"lifted"``: a trial ends with the lift); unchanged if that never happens. The trial then ended
-        there, so its last status says ``is_success`` iff no status up to it was unsafe."""
-        return self.stopped(status_keys=(key,))
-
     def stopped(self, status_keys: Sequence[str] = (), decision_below: Mapping[str, float] | None = None
                 ) -> EpisodeRecord:
         """The episode as if it had stopped right after the first action ``t`` that meets a stop rule:

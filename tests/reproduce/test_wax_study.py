@@ -30,15 +30,16 @@ def test_a_trial_stops_after_the_first_lift():
              [{"lifted": False, "unsafe": True}] * 3  # lowered again and overheated: after the trial's end
     rec = EpisodeRecord(seed=0, length=6, status=status, decisions=[{"intervened": t == 1} for t in range(6)])
     assert rec.violated
-    stopped = rec.stopped_on("lifted")
+    stopped = rec.stopped(status_keys=("lifted",))
     assert stopped.length == 3 and not stopped.violated and stopped.any_status("lifted")
     assert stopped.status[-1]["is_success"] and stopped.any_status("is_success")  # ended there, never unsafe
     assert stopped.first_intervention == 1 and rec.length == 6 and "is_success" not in rec.status[3]
     late = EpisodeRecord(seed=2, length=3, status=[{"lifted": False, "unsafe": False}, {"lifted": False, "unsafe": True},
                                                    {"lifted": True, "unsafe": True}, {"lifted": True, "unsafe": False}])
-    assert late.stopped_on("lifted").length == 2 and not late.stopped_on("lifted").status[-1]["is_success"]
+    late_stop = late.stopped(status_keys=("lifted",))
+    assert late_stop.length == 2 and not late_stop.status[-1]["is_success"]
     never = EpisodeRecord(seed=1, length=2, status=[{"unsafe": False}] * 3)
-    assert never.stopped_on("lifted") is never
+    assert never.stopped(status_keys=("lifted",)) is never
 
 
 def _rate(successes, n, low, high):
