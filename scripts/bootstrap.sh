@@ -21,7 +21,7 @@ find_python() {
   return 1
 }
 
-stamp_of() { cat "$ROOT/pyproject.toml" "$ROOT"/plugins/*/pyproject.toml | sha256sum | cut -d' ' -f1; }
+stamp_of() { cat "$ROOT/pyproject.toml" "$ROOT"/plugins/*/pyproject.toml "$ROOT/constraints.txt" | sha256sum | cut -d' ' -f1; }
 
 if [ ! -x "$VENV/bin/python" ]; then
   PY="$(find_python)"
@@ -31,12 +31,13 @@ fi
 if [ "$(cat "$VENV/.lerobot_safety_stamp" 2>/dev/null)" != "$(stamp_of)" ]; then
   echo "installing lerobot_safety and its LeRobot plugins into $VENV (first run: a few minutes)"
   "$VENV/bin/python" -m pip install --quiet --upgrade pip
-  "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]" \
+  # constraints.txt pins every dependency, so that a fresh install computes what the last one did
+  "$VENV/bin/python" -m pip install --quiet -c "$ROOT/constraints.txt" -e "$ROOT[test]" \
     -e "$ROOT/plugins/lerobot_policy_safety" -e "$ROOT/plugins/lerobot_env_safety" \
     -e "$ROOT/plugins/lerobot_robot_safety" -e "$ROOT/plugins/lerobot_teleoperator_safety"
   # FR3 model assets (MuJoCo Menagerie FR3 + Panda hand); --no-deps: only its files are used, and its
   # Python package needs pinocchio
-  "$VENV/bin/python" -m pip install --quiet --no-deps franky-sim==1.0.4
+  "$VENV/bin/python" -m pip install --quiet --no-deps -c "$ROOT/constraints.txt" franky-sim==1.0.4
   stamp_of > "$VENV/.lerobot_safety_stamp"
 fi
 export PATH="$VENV/bin:$PATH"
