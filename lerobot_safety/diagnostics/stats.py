@@ -21,6 +21,7 @@ from statistics import NormalDist
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 import scipy.stats
 import torch
@@ -179,16 +180,27 @@ class _Standardized:
         return (x - self.mean) / self.std
 
 
+_NEWTON_MAX_FEATURES = 512
+"""Probes on at most this many features are fitted by Newton's method (their ``(D+1)^2`` Hessian is cheap
+next to the ``N x D`` data), wider ones by L-BFGS; both minimise the same strictly convex objective."""
+
+
 def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
                   init: np.ndarray | None = None, weights: np.ndarray | None = None) -> np.ndarray:
     """Fit ``p(y=1|x) = sigmoid(x @ w + b)``; returns ``theta = [w, b]``.
 
     Minimises the mean binary cross-entropy (nats) plus ``0.5 * l2 * ||w||^2`` (the bias is not
-    penalised) by full-batch L-BFGS (scipy, float64, analytic gradient), from ``init`` (a warm start,
-    e.g. the solution for a stronger penalty) or from ``w = 0``, ``b = logit(mean(y))``. The objective
-    is strictly convex for ``l2 > 0``: the optimum is unique, and the result does not depend on the
-    start beyond the solver tolerance. ``weights`` (e.g. bootstrap multiplicities) turn the mean BCE
-    into a weighted mean.
+    penalised), from ``init`` (a warm start, e.g. the solution for a stronger penalty) or from ``w = 0``,
+    ``b = logit(mean(y))``. The objective is strictly convex for ``l2 > 0``: the optimum is unique, and the
+    result does not depend on the start or the solver beyond its tolerance. ``weights`` (e.g. bootstrap
+    multiplicities) turn the mean BCE into a weighted mean.
+
+    Solver: with at most ``_NEWTON_MAX_FEATURES`` features, damped Newton steps (exact Hessian,
+    Cholesky solve, backtracking line search) until the Newton decrement ``g^T H^-1 g / 2`` falls below
+    ``1e-12`` nats. Near-separable labels under a weak penalty (an informative encoder, ``l2 = 1e-3``) make
+    the objective badly conditioned; first-order methods then spend hundreds of iterations there, Newton a
+    few tens. Wider probes use full-batch L-BFGS (scipy, analytic gradient). ``max_iter`` caps the
+    iterations of either.
     """
     n, d = x.shape
     wts = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64) * (n / float(np.sum(weights)))
@@ -197,19 +209,55 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
         init = np.zeros(d + 1)
         init[d] = math.log(prior / (1.0 - prior))
 
-    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        w = theta[:d]
-        z = x @ w + theta[d]
-        loss = float(np.mean(wts * (np.logaddexp(0.0, z) - y * z))) + 0.5 * l2 * float(w @ w)
-        r = wts * (_sigmoid(z) - y) / n
-        grad = np.empty(d + 1)
-        grad[:d] = x.T @ r + l2 * w
-        grad[d] = r.sum()
-        return loss, grad
+    def loss_of(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        z = x @ theta[:d] + theta[d]
+        return float(np.mean(wts * (np.logaddexp(0.0, z) - y * z))) + 0.5 * l2 * float(theta[:d] @ theta[:d]), z
 
-    res = scipy.optimize.minimize(objective, init, jac=True, method="L-BFGS-B",
-                                  options={"maxiter": max_iter, "gtol": 1e-7, "ftol": 1e-10})
-    return res.x
+    def gradient(theta: np.ndarray, z: np.ndarray) -> np.ndarray:
+        r = wts * (_sigmoid(z) - y) / n
+        return np.concatenate([x.T @ r + l2 * theta[:d], [r.sum()]])
+
+    if d > _NEWTON_MAX_FEATURES:
+        def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            loss, z = loss_of(theta)
+            return loss, gradient(theta, z)
+
+        res = scipy.optimize.minimize(objective, init, jac=True, method="L-BFGS-B",
+                                      options={"maxiter": max_iter, "gtol": 1e-7, "ftol": 1e-10})
+        return res.x
+
+    theta = np.array(init, dtype=np.float64)
+    loss, z = loss_of(theta)
+    ridge = np.full(d + 1, l2)
+    ridge[d] = 0.0
+    for _ in range(max_iter):
+        grad = gradient(theta, z)
+        p = _sigmoid(z)
+        s = wts * p * (1.0 - p) / n
+        xs = x * s[:, None]
+        hess = np.empty((d + 1, d + 1))
+        hess[:d, :d] = xs.T @ x
+        hess[:d, d] = hess[d, :d] = xs.sum(axis=0)
+        hess[d, d] = s.sum()
+        hess[np.diag_indices(d + 1)] += ridge + 1e-12  # the bias block alone is singular if every p saturates
+        try:
+            step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(hess), grad)
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(hess, grad, rcond=None)[0]
+        decrement = float(grad @ step)
+        if not decrement > 2e-12:  # also stops on a NaN
+            break
+        t = 1.0
+        for _ in range(60):  # Armijo backtracking; a Newton step of a convex objective descends
+            cand = theta - t * step
+            c_loss, c_z = loss_of(cand)
+            if c_loss <= loss - 0.25 * t * decrement:
+                break
+            t *= 0.5
+        else:
+            break  # no descent left at floating-point resolution
+        theta, loss, z = cand, c_loss, c_z
+    return theta
 
 
 def _nll_nats(logits: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -450,7 +498,7 @@ def observability_probe(
        negative log-likelihoods of all samples are pooled, so every trajectory is used for the
        estimate, not a 10 % evaluation split.
     2. The probe of a fold: features standardised with its training rows' statistics; logistic
-       regression (mean BCE + ``0.5 * l2 * ||w||^2``, L-BFGS, :func:`_fit_logistic`); its logits are
+       regression (mean BCE + ``0.5 * l2 * ||w||^2``, Newton or L-BFGS, :func:`_fit_logistic`); its logits are
        divided by a temperature ``T`` (:func:`_fit_temperature`).
     3. Nested choice of ``l2`` and ``T``, inside the fold's training folds only: for every candidate
        penalty, each training fold is scored by a probe fitted on the remaining training folds; the
@@ -500,7 +548,7 @@ def observability_probe(
             the cross-fitting itself, whose fits are warm-started).
         n_boot: bootstrap resamples of the interval.
         confidence: two-sided level of the interval.
-        max_iter: maximum number of L-BFGS iterations per fit.
+        max_iter: maximum number of solver iterations per fit (:func:`_fit_logistic`).
         temperature_bounds: ``(T_min, T_max)`` searched by the temperature scaling. ``T_min = 0.25``
             (at most 4x sharper than the probe) keeps a near-separable calibration set from driving
             ``T`` towards 0.

@@ -194,6 +194,40 @@ def _grouped(n_groups: int, per_group: int) -> np.ndarray:
     return np.repeat(np.arange(n_groups), per_group)
 
 
+def _penalised_logistic_gradient(x, y, theta, l2, weights=None):
+    """Gradient of mean_i w_i (softplus(z_i) - y_i z_i) / mean(w) + l2/2 ||w||^2 (bias unpenalised), by hand."""
+    w = np.ones(len(y)) if weights is None else weights / weights.mean()
+    z = x @ theta[:-1] + theta[-1]
+    r = w * (1.0 / (1.0 + np.exp(-z)) - y) / len(y)
+    return np.concatenate([x.T @ r + l2 * theta[:-1], [r.sum()]])
+
+
+@pytest.mark.parametrize("newton", [True, False])
+@pytest.mark.parametrize("l2", [1.0, 1e-3])
+def test_probe_fit_reaches_the_unique_optimum_of_the_penalised_likelihood(monkeypatch, newton, l2):
+    """Both solvers of the probe (Newton up to _NEWTON_MAX_FEATURES features, L-BFGS above) end at a
+    stationary point of the strictly convex objective, i.e. its unique minimiser, also on the badly
+    conditioned near-separable data of a weak penalty; weights act like repeated rows."""
+    rng = np.random.default_rng(3)
+    n, d = 600, 24
+    x = rng.normal(size=(n, d))
+    y = (x[:, 0] + 0.3 * x[:, 1] + 0.15 * rng.normal(size=n) > 0.8).astype(float)  # near-separable
+    monkeypatch.setattr(stats_mod, "_NEWTON_MAX_FEATURES", d if newton else d - 1)
+    theta = stats_mod._fit_logistic(x, y, l2, max_iter=500)
+    grad = _penalised_logistic_gradient(x, y, theta, l2)
+    assert np.abs(grad).max() < (1e-6 if newton else 1e-4), np.abs(grad).max()
+    # the other solver from another start lands on the same weights
+    monkeypatch.setattr(stats_mod, "_NEWTON_MAX_FEATURES", d - 1 if newton else d)
+    other = stats_mod._fit_logistic(x, y, l2, max_iter=2000, init=rng.normal(size=d + 1))
+    assert np.abs(other - theta).max() < 1e-2 * max(1.0, np.abs(theta).max())
+    # integer weights equal repeated rows
+    mult = rng.integers(1, 4, size=n).astype(float)
+    monkeypatch.setattr(stats_mod, "_NEWTON_MAX_FEATURES", d if newton else d - 1)
+    weighted = stats_mod._fit_logistic(x, y, l2, max_iter=500, weights=mult)
+    rep = np.repeat(np.arange(n), mult.astype(int))
+    assert np.abs(_penalised_logistic_gradient(x[rep], y[rep], weighted, l2)).max() < (1e-6 if newton else 1e-4)
+
+
 def _true_normalized_mi(prior: float, separation: float) -> float:
     """I(Y;X)/H(Y) for y ~ Bernoulli(prior), x | y ~ N(mu_y, I) with |mu_1 - mu_0| = separation.
 
