@@ -479,7 +479,7 @@ def observability_probe(
     l2: float | Sequence[float] = L2_GRID,
     folds: int = 5,
     debias: bool = True,
-    refits: int = 20,
+    refits: int = 50,
     n_boot: int = 2000,
     confidence: float = 0.95,
     max_iter: int = 500,

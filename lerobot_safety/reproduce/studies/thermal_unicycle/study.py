@@ -64,7 +64,7 @@ class Profile:
     # the probe uses the held-out split. Its interval narrows like 1/sqrt(trajectories).
     diagnostics_episodes: int = 750
     # The probe keeps every k-th frame of a trajectory (neighbouring frames carry nearly the same information).
-    probe_frame_stride: int = 8
+    probe_frame_stride: int = 4
     rollout_max_windows: int = 2000
     demo_episodes: int = 40
     nominal_steps: int = 600
