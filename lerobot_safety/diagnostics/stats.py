@@ -183,6 +183,7 @@ class _Standardized:
 _NEWTON_MAX_FEATURES = 512
 """Probes on at most this many features are fitted by Newton's method (their ``(D+1)^2`` Hessian is cheap
 next to the ``N x D`` data), wider ones by L-BFGS; both minimise the same strictly convex objective."""
+_HESSIAN_ROWS = 16384  # rows per block of the Newton Hessian's accumulation
 
 
 def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
@@ -234,10 +235,12 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
         grad = gradient(theta, z)
         p = _sigmoid(z)
         s = wts * p * (1.0 - p) / n
-        xs = x * s[:, None]
-        hess = np.empty((d + 1, d + 1))
-        hess[:d, :d] = xs.T @ x
-        hess[:d, d] = hess[d, :d] = xs.sum(axis=0)
+        hess = np.zeros((d + 1, d + 1))
+        for lo in range(0, n, _HESSIAN_ROWS):  # rows in blocks: the weighted copy stays small
+            xs = x[lo:lo + _HESSIAN_ROWS] * s[lo:lo + _HESSIAN_ROWS, None]
+            hess[:d, :d] += xs.T @ x[lo:lo + _HESSIAN_ROWS]
+            hess[:d, d] += xs.sum(axis=0)
+        hess[d, :d] = hess[:d, d]
         hess[d, d] = s.sum()
         hess[np.diag_indices(d + 1)] += ridge + 1e-12  # the bias block alone is singular if every p saturates
         try:

@@ -226,6 +226,9 @@ def test_probe_fit_reaches_the_unique_optimum_of_the_penalised_likelihood(monkey
     weighted = stats_mod._fit_logistic(x, y, l2, max_iter=500, weights=mult)
     rep = np.repeat(np.arange(n), mult.astype(int))
     assert np.abs(_penalised_logistic_gradient(x[rep], y[rep], weighted, l2)).max() < (1e-6 if newton else 1e-4)
+    if newton:  # the Hessian accumulated over row blocks (here 7 rows each) gives the same fit
+        monkeypatch.setattr(stats_mod, "_HESSIAN_ROWS", 7)
+        np.testing.assert_allclose(stats_mod._fit_logistic(x, y, l2, max_iter=500), theta, rtol=1e-7, atol=1e-9)
 
 
 def _true_normalized_mi(prior: float, separation: float) -> float:
