@@ -214,14 +214,14 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
         z = x @ theta[:d] + theta[d]
         return float(np.mean(wts * (np.logaddexp(0.0, z) - y * z))) + 0.5 * l2 * float(theta[:d] @ theta[:d]), z
 
-    def gradient(theta: np.ndarray, z: np.ndarray) -> np.ndarray:
-        r = wts * (_sigmoid(z) - y) / n
+    def gradient(theta: np.ndarray, p: np.ndarray) -> np.ndarray:  # p = sigmoid(z)
+        r = wts * (p - y) / n
         return np.concatenate([x.T @ r + l2 * theta[:d], [r.sum()]])
 
     if d > _NEWTON_MAX_FEATURES:
         def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
             loss, z = loss_of(theta)
-            return loss, gradient(theta, z)
+            return loss, gradient(theta, _sigmoid(z))
 
         res = scipy.optimize.minimize(objective, init, jac=True, method="L-BFGS-B",
                                       options={"maxiter": max_iter, "gtol": 1e-7, "ftol": 1e-10})
@@ -232,8 +232,8 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
     ridge = np.full(d + 1, l2)
     ridge[d] = 0.0
     for _ in range(max_iter):
-        grad = gradient(theta, z)
         p = _sigmoid(z)
+        grad = gradient(theta, p)
         s = wts * p * (1.0 - p) / n
         hess = np.zeros((d + 1, d + 1))
         for lo in range(0, n, _HESSIAN_ROWS):  # rows in blocks: the weighted copy stays small
