@@ -155,6 +155,17 @@ def _decode_video_frames(ds: Any, rows: np.ndarray, key: str, progress: bool) ->
     return np.stack(out)
 
 
+def episode_ranges(episodes: Sequence[int]) -> str:
+    """Sorted episode indices as runs, e.g. ``[0, 1, 2, 5, 7, 8] -> "0-2, 5, 7-8"``."""
+    runs: list[list[int]] = []
+    for e in sorted({int(e) for e in episodes}):
+        if runs and e == runs[-1][1] + 1:
+            runs[-1][1] = e
+        else:
+            runs.append([e, e])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs) or "none"
+
+
 def resolve_episodes(
     available: Sequence[int],
     *,
@@ -172,7 +183,8 @@ def resolve_episodes(
     """
     avail = sorted({int(e) for e in available})
     if episodes is not None:
-        chosen, source = sorted({int(e) for e in episodes}), "--episodes"
+        chosen = sorted({int(e) for e in episodes})
+        source = f"{len(chosen)} given episode{'s' if len(chosen) != 1 else ''} ({episode_ranges(chosen)})"
     elif splits_file is not None:
         splits = load_splits(splits_file)
         if split not in splits:

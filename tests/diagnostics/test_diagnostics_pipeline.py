@@ -178,9 +178,9 @@ def _is_png(path: Path) -> bool:
 # --------------------------------------------------------------------------------------------------
 def test_raw_signal_estimation_gap_ir_far_above_rgb():
     """The IR camera reveals the heat (vehicle brightness 70 + 185 h), RGB only through the latched
-    "burnt" look: the raw IR signal's normalised MI must be far above RGB's (measured on 300 simulated
-    32x32 trajectories with the old 80/10/10 split, seeds 0..9: IR median ~0.79, RGB ~0.45, concat ~0.84;
-    the pooled cross-fitting needs one fold seed, two are used to check the per-seed bookkeeping)."""
+    "burnt" look: the raw IR signal's normalised MI must be far above RGB's, on 300 simulated 32x32
+    trajectories (the pooled cross-fitting needs one fold seed; two are used to check the per-seed
+    bookkeeping)."""
     frames = simulate_frames(300, 32, seed=0)
     emb = raw_signal_embeddings(frames)  # default: per-channel intensity statistics
     assert set(emb) == {"rgb", "ir", "rgb+ir"}
@@ -312,6 +312,9 @@ def test_resolve_episodes_priorities(tmp_path):
     avail = range(20)
     assert resolve_episodes(avail)[0] == list(range(20))
     assert resolve_episodes(avail, episodes=[3, 1, 3])[0] == [1, 3]
+    # explicitly given episodes are named in the description the reports print
+    assert resolve_episodes(avail, episodes=[7, 0, 1, 2, 5, 8])[1] == "6 given episodes (0-2, 5, 7-8)"
+    assert resolve_episodes(avail, episodes=[4])[1] == "1 given episode (4)"
     path = save_splits({"train": list(range(15)), "test": [15, 16, 19]}, tmp_path / "s.json")
     assert resolve_episodes(avail, splits_file=path)[0] == [15, 16, 19]
     assert resolve_episodes(avail, held_out=[[1, 2, 3], [2, 3, 4]])[0] == [2, 3]
