@@ -69,9 +69,11 @@ class Profile:
     demo_episodes: int = 40
     nominal_steps: int = 600
     calibration_alpha: float = 0.12
-    calibration_episodes: int = 10
+    # The conformal eps is an order statistic of the calibration failures' scores: the issue asks for >= 20 of
+    # them (each calibration episode is one nominal run, and not every run fails), and >= 20 evaluation episodes.
+    calibration_episodes: int = 28
     heldout_calibration_episodes: int = 10
-    shield_eval_episodes: int = 10
+    shield_eval_episodes: int = 20
     batch_size: int = 4
     wm_overrides: dict[str, Any] = field(default_factory=dict)
     hj_overrides: dict[str, Any] = field(default_factory=dict)
