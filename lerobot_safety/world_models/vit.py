@@ -188,6 +188,7 @@ class ViTWorldModelConfig:
     classifier_hidden: int
     use_tactile: bool
     state_loss_scale: float
+    failure_class_balance: bool = False
 
 
 class Dynamics(nn.Module):
@@ -341,7 +342,12 @@ class ViTWorldModel(nn.Module):
         logits = self.imagined_window_logits(tokens, states, actions, tactile)
         w = torch.ones_like(logits) if valid is None else valid.to(logits.dtype)
         bce = F.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype), reduction="none")
-        loss = (bce * w).sum() / w.sum().clamp_min(1.0)
+        if self.config.failure_class_balance:  # mean over the failure frames + mean over the others, halved
+            pos = w * (labels > 0.5).to(w.dtype)
+            neg = w - pos
+            loss = 0.5 * ((bce * pos).sum() / pos.sum().clamp_min(1.0) + (bce * neg).sum() / neg.sum().clamp_min(1.0))
+        else:
+            loss = (bce * w).sum() / w.sum().clamp_min(1.0)
         acc = (((logits > 0) == (labels > 0.5)).to(w.dtype) * w).sum() / w.sum().clamp_min(1.0)
         return loss, {"failure_bce": loss.detach(), "failure_acc": acc.detach()}
 

@@ -446,3 +446,19 @@ def test_stock_lerobot_train_phases_then_shield_and_diagnostics(pour_dataset, tm
     entry = roll["models"][wm.name]
     assert entry["open_loop"]["n"] == roll["n_windows"] * 8
     assert (tmp_path / "roll" / "rollout.md").is_file() and any(p.startswith("strip_") for p in roll["plots"])
+
+
+def test_class_balanced_failure_loss_weighs_each_class_equally(monkeypatch):
+    """``failure_class_balance``: (mean BCE over failure frames + mean BCE over safe frames) / 2, padding
+    excluded; without it, the plain mean over the valid frames (the method's BCE). Worked by hand below."""
+    model = tiny_core(use_tactile=True)
+    logits = torch.tensor([[2.0, -1.0, 0.0, 3.0]])
+    labels = torch.tensor([[1.0, 0.0, 0.0, 1.0]])
+    valid = torch.tensor([[True, True, True, False]])  # the last frame is padding
+    monkeypatch.setattr(model, "imagined_window_logits", lambda *a: logits)
+    sp = lambda x: float(np.log1p(np.exp(x)))  # noqa: E731  softplus: BCE(z, 1) = sp(-z), BCE(z, 0) = sp(z)
+    plain, _ = model.failure_loss(None, None, None, None, labels, valid)
+    assert float(plain) == pytest.approx((sp(-2.0) + sp(-1.0) + sp(0.0)) / 3, rel=1e-6)
+    model.config.failure_class_balance = True
+    balanced, _ = model.failure_loss(None, None, None, None, labels, valid)
+    assert float(balanced) == pytest.approx(0.5 * (sp(-2.0) + (sp(-1.0) + sp(0.0)) / 2), rel=1e-6)

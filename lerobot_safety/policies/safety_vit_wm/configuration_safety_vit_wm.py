@@ -100,6 +100,9 @@ class SafetyViTWMConfig(PreTrainedConfig):
     mlp_dim: int = 2048
     classifier_hidden: int = 256
     state_loss_scale: float = 1.0
+    # False: the method's BCE, a mean over every frame of the windows. True: the mean over the failure frames
+    # and the mean over the safe frames, averaged (a rare failure label then weighs as much as the rest).
+    failure_class_balance: bool = False
 
     # ---- optimisation: AdamW, linear warm-up + cosine decay, EMA of the predictor
     optimizer_lr: float = 1e-4  # predictor
