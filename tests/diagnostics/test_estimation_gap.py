@@ -66,7 +66,7 @@ def _row(result: dict, modality: str) -> dict:
     return row
 
 
-def test_rgb_encoder_knows_far_less_about_heat_than_the_ir_encoder(world_models, unseen_dataset, tmp_path):
+def test_rgb_encoder_knows_less_about_heat_than_the_ir_encoder(world_models, unseen_dataset, tmp_path):
     from lerobot_safety.diagnostics.pipeline import diagnose_observability, load_world_model
 
     rgb = load_world_model(world_models["rgb"], name="RGB")
