@@ -11,8 +11,11 @@ Observations are turned into patch tokens by **frozen** per-modality patch encod
   block by AdaLN (:class:`AdaLNBlock`, zero-initialised modulation: the block starts as the standard pre-LN
   block). The output at frame ``i`` predicts the tokens and state of frame ``i + 1`` (one-step teacher
   forcing, :meth:`ViTWorldModel.world_model_loss`).
-* the **failure classifier** ``logit = MLP(concat(mean_n tokens, c))``; it is trained on the model's own
-  open-loop rollouts with the predictor frozen (:meth:`ViTWorldModel.failure_loss`).
+* the **failure classifier** ``logit = MLP(standardise(concat(mean_n tokens, c)))``; it is trained on the
+  model's own open-loop rollouts with the predictor frozen (:meth:`ViTWorldModel.failure_loss`). The
+  standardisation (:class:`RunningStandardizer`, statistics of every training frame the head has seen) matters:
+  a frozen encoder's pooled features vary little around a large common offset (the tactile load moves the
+  pooled, projected feature by a few hundredths), and an MLP on the raw features learns only the base rate.
 
 The RGB-only variant is the same architecture with the tactile input replaced by zeros (``use_tactile``).
 
@@ -44,6 +47,7 @@ __all__ = [
     "AdaLNBlock",
     "ConvPatchAutoencoder",
     "HubPatchEncoder",
+    "RunningStandardizer",
     "ViTLatentWorldModel",
     "ViTWorldModel",
     "ViTWorldModelConfig",
@@ -167,6 +171,44 @@ class AdaLNBlock(nn.Module):
         return x + (1 + g2) * self.linear2(F.gelu(self.linear1(h)))
 
 
+class RunningStandardizer(nn.Module):
+    """``(x - mean) / sqrt(var + eps)`` per feature, with the mean and (population) variance of every row
+    passed to :meth:`update` (Chan et al.'s pairwise update, so the statistics are exactly those of all rows
+    so far, whatever the batch sizes). Only the training loss updates (:meth:`ViTWorldModel.failure_loss`);
+    calling the module only applies the statistics, so validation, imagination and shields never move them.
+    The statistics are buffers, saved with the model; before any update it is the identity. A constant
+    feature maps to 0."""
+
+    def __init__(self, dim: int, eps: float = 1e-4):
+        super().__init__()
+        self.eps = float(eps)
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: Tensor) -> None:
+        rows = x.detach().reshape(-1, x.shape[-1]).double()
+        n = float(rows.shape[0])
+        if n == 0:
+            return
+        b_mean, b_var = rows.mean(0), rows.var(0, unbiased=False)
+        total = self.count + n
+        if float(self.count) == 0.0:
+            self.mean.copy_(b_mean)
+            self.var.copy_(b_var)
+        else:
+            delta = b_mean - self.mean
+            m2 = self.var * self.count + b_var * n + delta.pow(2) * self.count * n / total
+            self.mean.add_(delta * n / total)
+            self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def forward(self, x: Tensor) -> Tensor:
+        mean, std = self.mean.to(x.dtype), (self.var + self.eps).sqrt().to(x.dtype)
+        return (x - mean) / std
+
+
 @dataclass
 class ViTWorldModelConfig:
     """Sizes of the token world model; the policy config ``SafetyViTWMConfig`` holds the defaults and the
@@ -249,6 +291,7 @@ class ViTWorldModel(nn.Module):
         self.dynamics = Dynamics(config)
         self.ema_dynamics = copy.deepcopy(self.dynamics).requires_grad_(False)
         c = config
+        self.classifier_input = RunningStandardizer(c.token_dim + c.tactile_embed_dim)
         self.classifier = nn.Sequential(
             nn.Linear(c.token_dim + c.tactile_embed_dim, c.classifier_hidden), nn.GELU(),
             nn.Linear(c.classifier_hidden, c.classifier_hidden), nn.GELU(), nn.Linear(c.classifier_hidden, 1))
@@ -301,10 +344,15 @@ class ViTWorldModel(nn.Module):
             out_a.append(past_actions)
         return torch.stack(out_t, 1), torch.stack(out_s, 1), torch.stack(out_a, 1)
 
-    def failure_logit(self, tokens: Tensor, tactile: Tensor) -> Tensor:
-        """Classifier logit of frames ``tokens [..., N, E]`` with the tactile feature ``[..., T]``."""
+    def failure_logit(self, tokens: Tensor, tactile: Tensor, update_stats: Tensor | None = None) -> Tensor:
+        """Classifier logit of frames ``tokens [..., N, E]`` with the tactile feature ``[..., T]``.
+        ``update_stats`` (a boolean mask over the frames, training only): first add those frames' features to
+        the input standardisation's statistics."""
         cond = self.rollout_dynamics.tactile_vector(tactile)
-        return self.classifier(torch.cat([tokens.mean(-2), cond], -1))[..., 0]
+        features = torch.cat([tokens.mean(-2), cond], -1)
+        if update_stats is not None:
+            self.classifier_input.update(features[update_stats.expand(features.shape[:-1])])
+        return self.classifier(self.classifier_input(features))[..., 0]
 
     # ---------------------------------------------------------------- losses
     def world_model_loss(self, tokens: Tensor, states: Tensor, actions: Tensor, tactile: Tensor,
@@ -325,21 +373,28 @@ class ViTWorldModel(nn.Module):
         loss = tok_loss + self.config.state_loss_scale * st_loss
         return loss, {"token_mse": tok_loss.detach(), "state_mse": st_loss.detach()}
 
-    def imagined_window_logits(self, tokens: Tensor, states: Tensor, actions: Tensor, tactile: Tensor) -> Tensor:
+    def imagined_window_logits(self, tokens: Tensor, states: Tensor, actions: Tensor, tactile: Tensor,
+                               update_stats: Tensor | None = None) -> Tensor:
         """Logits of a window of ``L`` frames ``[B, L, ...]``: frames ``0..H-1`` are observed, the rest
         imagined from them under ``actions[:, H-1 : L-1]`` with the frozen rollout dynamics and the tactile
-        feature of frame ``H-1`` held fixed. Returns the logits of frames ``H-1 .. L-1`` ``[B, L-H+1]``."""
+        feature of frame ``H-1`` held fixed. Returns the logits of frames ``H-1 .. L-1`` ``[B, L-H+1]``;
+        ``update_stats``: see :meth:`failure_logit` (a ``[B, L-H+1]`` mask)."""
         h = self.config.history
         with torch.no_grad():
             pred, _ = self.rollout(tokens[:, :h], states[:, :h], actions[:, : h - 1], tactile, actions[:, h - 1 : -1])
         frames = torch.cat([tokens[:, h - 1 : h], pred], 1)
-        return self.failure_logit(frames, tactile[:, None].expand(-1, frames.shape[1], -1))
+        return self.failure_logit(frames, tactile[:, None].expand(-1, frames.shape[1], -1), update_stats)
 
     def failure_loss(self, tokens: Tensor, states: Tensor, actions: Tensor, tactile: Tensor, labels: Tensor,
                      valid: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         """BCE of :meth:`imagined_window_logits` against ``labels [B, L-H+1]`` (the labels of frames
-        ``H-1 .. L-1``), masked by ``valid``; the world model is frozen (no gradient reaches it)."""
-        logits = self.imagined_window_logits(tokens, states, actions, tactile)
+        ``H-1 .. L-1``), masked by ``valid``; the world model is frozen (no gradient reaches it). In training
+        mode with gradients enabled, the valid frames first join the classifier's input statistics."""
+        if self.training and torch.is_grad_enabled():
+            update = torch.ones(labels.shape, dtype=torch.bool, device=labels.device) if valid is None else valid.bool()
+        else:
+            update = None
+        logits = self.imagined_window_logits(tokens, states, actions, tactile, update)
         w = torch.ones_like(logits) if valid is None else valid.to(logits.dtype)
         bce = F.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype), reduction="none")
         if self.config.failure_class_balance:  # mean over the failure frames + mean over the others, halved

@@ -462,3 +462,84 @@ def test_class_balanced_failure_loss_weighs_each_class_equally(monkeypatch):
     model.config.failure_class_balance = True
     balanced, _ = model.failure_loss(None, None, None, None, labels, valid)
     assert float(balanced) == pytest.approx(0.5 * (sp(-2.0) + (sp(-1.0) + sp(0.0)) / 2), rel=1e-6)
+
+
+def test_running_standardizer_keeps_the_statistics_of_every_row_it_was_given():
+    """Buffers = the mean and population variance of all rows passed to ``update`` (numpy below), whatever
+    the batch sizes; calling the module, in training mode or not, only applies them."""
+    from lerobot_safety.world_models.vit import RunningStandardizer
+
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 0.01, (n, 5)) * np.array([1, 2, 3, 4, 5]) for n in (7, 1, 40)]
+    norm = RunningStandardizer(5, eps=0.0).train()
+    x0 = torch.tensor(batches[0], dtype=torch.float32)
+    assert torch.equal(norm(x0), x0)  # identity before any update, and calling it does not update
+    for b in batches:
+        norm.update(torch.tensor(b, dtype=torch.float32).reshape(-1, 1, 5))  # any leading shape
+    rows = np.concatenate(batches)
+    np.testing.assert_allclose(norm.mean.numpy(), rows.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(norm.var.numpy(), rows.var(0), rtol=1e-4)
+    out = norm(torch.tensor(rows[:4], dtype=torch.float32))
+    assert float(norm.count) == 48
+    np.testing.assert_allclose(out.numpy(), (rows[:4] - rows.mean(0)) / rows.std(0), rtol=1e-3, atol=1e-3)
+    const = RunningStandardizer(2)
+    const.update(torch.full((4, 2), 0.7))
+    assert torch.equal(const(torch.full((4, 2), 0.7)), torch.zeros(4, 2))  # a constant feature maps to 0
+
+
+def test_only_the_failure_loss_in_training_moves_the_head_input_statistics():
+    """Validation (``no_grad``), evaluation mode and margins leave the statistics alone; a training step
+    adds exactly its valid frames (padding excluded)."""
+    model = tiny_core(use_tactile=True)
+    data = synthetic_episodes(4, seed=3)
+    args = (data["tokens"], data["states"], data["actions"], data["tactile"], data["failure"][:, H - 1:])
+    valid = torch.ones(4, L - H + 1, dtype=torch.bool)
+    valid[0, -5:] = False
+    with torch.no_grad():
+        model.failure_loss(*args, valid)
+    model.eval().failure_loss(*args, valid)
+    model.failure_logit(data["tokens"][:, 0], data["tactile"])
+    assert float(model.classifier_input.count) == 0
+    model.train().failure_loss(*args, valid)
+    assert float(model.classifier_input.count) == int(valid.sum()) == 4 * (L - H + 1) - 5
+
+
+class IdentityStandardizer(nn.Identity):
+    def update(self, x: torch.Tensor) -> None:
+        pass
+
+
+def test_failure_head_learns_a_label_carried_by_a_small_tactile_offset():
+    """The regime of a frozen encoder's pooled features: the tactile feature is ``0.5 + 0.01 b v`` (the
+    fill bit moves it by 1% of its size), and the label is ``b`` on tilted frames. A head trained at the CPU
+    profile's learning rate must read it; the same head fed the raw features keeps near-constant logits
+    (the base rate)."""
+    g = torch.Generator().manual_seed(0)
+    v = torch.randn(T, generator=torch.Generator().manual_seed(7))
+
+    def frames(n: int):
+        b = (torch.rand(n, generator=g) < 0.5).float()
+        tilt = torch.rand(n, generator=g)
+        tokens = 0.5 + 0.05 * tilt[:, None, None] * torch.ones(n, N, E) + 0.001 * torch.randn(n, N, E, generator=g)
+        tactile = 0.5 + 0.01 * b[:, None] * v + 0.001 * torch.randn(n, T, generator=g)
+        return tokens, tactile, b * (tilt > 0.5).float()
+
+    aurocs = {}
+    for standardise in (True, False):
+        model = tiny_core(use_tactile=True)
+        if not standardise:
+            model.classifier_input = IdentityStandardizer()
+        opt = torch.optim.AdamW(model.classifier.parameters(), lr=1e-3)
+        for _ in range(150):
+            tokens, tactile, y = frames(256)
+            logits = model.failure_logit(tokens, tactile, update_stats=torch.ones(len(y), dtype=torch.bool))
+            loss = nn.functional.binary_cross_entropy_with_logits(logits, y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        tokens, tactile, y = frames(2000)
+        with torch.no_grad():
+            logits = model.eval().failure_logit(tokens, tactile)
+        aurocs[standardise] = (binary_auroc(logits, y), float(logits.std()))
+    assert aurocs[True][0] >= 0.95, aurocs
+    assert aurocs[False][0] <= 0.8 and aurocs[False][1] < 0.1, aurocs  # near-constant logits: the base rate
