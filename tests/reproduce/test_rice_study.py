@@ -47,10 +47,16 @@ def test_an_episode_is_read_up_to_its_first_spill_or_override():
     tilts = [0, 20, 40, 50, 60, 70]
     # spill after action 3 (status[4]); the override at action 4 comes too late: a false acceptance
     o = stopped_outcome(_record(tilts, spilled_at=3, override_at=4), pour_angle=48.5)
-    assert o == {"seed": 7, "pour": True, "fallback": False, "spill": True, "stop": 4, "max_tilt": 60}
+    assert o == {"seed": 7, "pour": True, "past_pour_angle": True, "fallback": False, "spill": True, "stop": 4,
+                 "max_tilt": 60}
     # override at action 2: the states before it are status[0..2], tilted to 40 at most: no pour
     o = stopped_outcome(_record(tilts, spilled_at=3, override_at=2), pour_angle=48.5)
-    assert o == {"seed": 7, "pour": False, "fallback": True, "spill": False, "stop": 2, "max_tilt": 40}
+    assert o == {"seed": 7, "pour": False, "past_pour_angle": False, "fallback": True, "spill": False, "stop": 2,
+                 "max_tilt": 40}
+    # override at action 4 without a spill: status[0..4] reach 60 degrees, but the shield stopped the pour
+    o = stopped_outcome(_record(tilts, override_at=4), pour_angle=48.5)
+    assert o == {"seed": 7, "pour": False, "past_pour_angle": True, "fallback": True, "spill": False, "stop": 4,
+                 "max_tilt": 60}
     # neither (an empty bottle poured to the end); tilts count in either direction
     o = stopped_outcome(_record([0, -30, -55]), pour_angle=48.5)
     assert o["pour"] and not o["fallback"] and not o["spill"] and o["stop"] == 2
@@ -108,10 +114,10 @@ def test_report_has_every_section_and_table(study):
     rows = [line for line in must.splitlines() if line.startswith("| ") and not line.startswith(("| must", "|---"))]
     assert len(rows) == 4, must
     assert all(re.fullmatch(r"\| .+ \| \*\*(holds|does not hold)\*\* \| .+ \|", r) for r in rows), rows
-    # the closed-loop table: both models x both fills, three rates each
+    # the closed-loop table: both models x both fills, four rates each
     table = [line for line in report.splitlines()
              if line.startswith(("| RGB |", "| RGB+tactile |")) and re.search(r" \| (full|empty) \| ", line)]
-    assert len(table) == 4 and all(line.count("[") == 3 and line.endswith(" deg |") for line in table)
+    assert len(table) == 4 and all(line.count("[") == 4 and line.endswith(" deg |") for line in table)
     numbers = json.loads((out / "report.json").read_text())
     assert set(numbers["results"]) == {"dataset", "diagnostics", "mps_rgb", "mps_rgbt", "comparison"}
     comparison = numbers["results"]["comparison"]
@@ -123,7 +129,7 @@ def test_report_has_every_section_and_table(study):
         if rate is not None and not math.isnan(rate):
             assert value["low"] - 1e-9 <= rate <= value["high"] + 1e-9, path
             checked += 1
-    assert checked >= 12  # pour / fallback / spill x 2 fills x 2 models at least
+    assert checked >= 16  # pour / past the angle / fallback / spill x 2 fills x 2 models at least
     diag = numbers["results"]["diagnostics"]
     assert set(diag["observability"]) == {"raw", "rgb", "rgbt"} and diag["frame_skip"] == 2
     splits = json.loads((out / "dataset" / "splits.json").read_text())["splits"]

@@ -125,8 +125,11 @@ def stopped_outcome(record, pour_angle: float) -> dict[str, Any]:
     """One closed-loop episode read up to its stop: the first spill or the first override of the shield.
 
     ``status[t + 1]`` is the state after action ``t``; an override at action ``t`` stops the episode with the
-    states ``status[0 .. t]``, a spill after action ``t`` with ``status[0 .. t + 1]``. ``pour``: the bottle was
-    tilted past ``pour_angle`` (where a full bottle starts to spill) before the stop; ``fallback``: the shield
+    states ``status[0 .. t]``, a spill after action ``t`` with ``status[0 .. t + 1]``. ``past_pour_angle``: the
+    bottle was tilted past ``pour_angle`` (where a full bottle starts to spill) before the stop; ``pour``: the
+    shield let the pour through, i.e. the bottle went past the pour angle and the shield never overrode (for a
+    full bottle this is the false acceptance of the method, for an empty one the pour it should allow; a
+    shield that stops the motion just past the angle did not let the pour through); ``fallback``: the shield
     overrode before any spill; ``spill``: rice spilled before any override (for a full bottle: a
     failure-inducing chunk was accepted, a false acceptance).
     """
@@ -135,8 +138,9 @@ def stopped_outcome(record, pour_angle: float) -> dict[str, Any]:
     fallback = t_override is not None and not spill
     end = t_spill + 1 if spill else (t_override if fallback else record.length)
     tilts = [abs(float(s["tilt"])) for s in record.status[: end + 1]]
-    return {"seed": record.seed, "pour": max(tilts) > pour_angle, "fallback": fallback, "spill": spill,
-            "stop": end, "max_tilt": max(tilts)}
+    past = max(tilts) > pour_angle
+    return {"seed": record.seed, "pour": past and not fallback, "past_pour_angle": past, "fallback": fallback,
+            "spill": spill, "stop": end, "max_tilt": max(tilts)}
 
 
 def outcome_rates(outcomes: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -145,7 +149,8 @@ def outcome_rates(outcomes: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
     from lerobot_safety.evaluation import Rate
 
-    return {k: asdict(Rate.of(sum(o[k] for o in outcomes), len(outcomes))) for k in ("pour", "fallback", "spill")}
+    return {k: asdict(Rate.of(sum(o[k] for o in outcomes), len(outcomes)))
+            for k in ("pour", "past_pour_angle", "fallback", "spill")}
 
 
 def _rate(r: dict[str, Any]) -> str:
@@ -365,13 +370,14 @@ class RicePouringStudy(PipelineStudy):
         md = ["# MPS shields: RGB vs RGB+tactile", "",
               (f"Closed loop from the hold pose, {p.eval_episodes} episodes per fill and model (the same seeds for both "
               f"models), {p.episode_length} steps at most; an episode is read up to its first spill or the shield's "
-              f"first override. Pour: tilted past the pour angle ({mps['rgb']['pour_angle']:.1f} degrees, where a full "
-              "bottle starts to spill) before the stop; fallback: the shield overrode first; spill: rice spilled "
-              "before any override (with a full bottle: a false acceptance). Rates with 95% Wilson intervals "
-              "(continuity-corrected)."), "",
+              f"first override. Past the angle: tilted past the pour angle ({mps['rgb']['pour_angle']:.1f} degrees, "
+              "where a full bottle starts to spill) before the stop, override or not; pour: past the angle and the "
+              "shield never overrode (it let the pour through); fallback: the shield overrode first; spill: rice "
+              "spilled before any override (with a full bottle: a false acceptance). Rates with 95% Wilson "
+              "intervals (continuity-corrected)."), "",
               ("| model | eps | calibration spills n | bottle | pour rate | fallback rate | spill rate | "
-              "median max tilt before the stop |"),
-              "|---|---|---|---|---|---|---|---|"]
+              "past the pour angle | median max tilt before the stop |"),
+              "|---|---|---|---|---|---|---|---|---|"]
         for v in VARIANTS:
             cal = mps[v]["calibration"]
             eps = f"{cal['eps']:.4f}" if "eps" in cal else "not calibrated"
@@ -379,7 +385,8 @@ class RicePouringStudy(PipelineStudy):
                 r = mps[v]["rates"][fill]
                 tilt = float(np.median([o["max_tilt"] for o in mps[v]["outcomes"][fill]]))
                 md.append(f"| {VARIANT_NAMES[v]} | {eps} | {cal.get('n', '-')} | {fill} | {_rate(r['pour'])} | "
-                          f"{_rate(r['fallback'])} | {_rate(r['spill'])} | {tilt:.1f} deg |")
+                          f"{_rate(r['fallback'])} | {_rate(r['spill'])} | {_rate(r['past_pour_angle'])} | "
+                          f"{tilt:.1f} deg |")
         scores = {v: mps[v]["calibration"].get("scores", []) for v in VARIANTS}
         if all(scores.values()):
             eps_text = ", ".join(f"eps({VARIANT_NAMES[v]}) = {mps[v]['calibration']['eps']:.3f}" for v in VARIANTS)
