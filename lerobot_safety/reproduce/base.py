@@ -81,11 +81,21 @@ def default_jobs(device: str) -> int:
 
 
 def share_threads(jobs: int) -> None:
-    """This process's evaluations share the machine with ``jobs - 1`` training subprocesses."""
+    """This process's evaluations share the machine with ``jobs - 1`` training subprocesses: torch and the
+    BLAS libraries (numpy's and scipy's OpenBLAS, the probes' linear algebra) get the same share of the cores.
+    An OpenBLAS pool with more threads than its share of free cores spins while it waits for them, so a
+    probe fit beside a training then takes several times its single-thread time. Libraries already loaded are
+    limited through ``threadpoolctl``; ones loaded later read ``OPENBLAS_NUM_THREADS`` / ``MKL_NUM_THREADS``
+    (set here unless the user set them)."""
     if jobs > 1:
         import torch
+        from threadpoolctl import threadpool_limits
 
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // jobs))
+        share = max(1, (os.cpu_count() or 1) // jobs)
+        torch.set_num_threads(share)
+        for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, str(share))
+        threadpool_limits(limits=share, user_api="blas")
 
 
 class PipelineStudy:
