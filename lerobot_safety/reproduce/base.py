@@ -17,14 +17,14 @@ import shutil
 import time
 from collections.abc import Callable, Mapping
 from copy import deepcopy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
-from lerobot_safety.reproduce.stages import Pipeline, Stage
+from lerobot_safety.reproduce.stages import Pipeline, Rebuild, Stage
 
 __all__ = ["VARIANTS", "VARIANT_NAMES", "PipelineStudy", "ReportSection", "Study", "StudySpec", "WorldModelStudy",
-           "default_jobs", "read_json", "share_threads"]
+           "default_jobs", "read_json", "rebuild_study", "share_threads"]
 
 # The method's three world models: RGB-only, RGB+IR (MM), RGB in + IR reconstructed (RGB-MM)
 VARIANTS = ("rgb", "mm", "rgb_mm")
@@ -98,17 +98,32 @@ def share_threads(jobs: int) -> None:
         threadpool_limits(limits=share, user_api="blas")
 
 
+def rebuild_study(study: str, out: str, profile: str, seed: int, device: str, jobs: int,
+                  progress: bool) -> tuple[Pipeline, list[Stage]]:
+    """A registered study's pipeline and graph, as a stage's worker process rebuilds them
+    (:class:`~lerobot_safety.reproduce.stages.Rebuild`); the worker's threads get the same share as here."""
+    import lerobot_safety.reproduce.studies  # noqa: F401  (the built-in studies register at import)
+    from lerobot_safety.registry import get_study
+
+    built = get_study(study).build(Path(out), profile=profile, seed=seed, device=device, jobs=jobs, progress=progress)
+    share_threads(built.jobs)
+    return built.pipeline, built.graph()
+
+
 class PipelineStudy:
     """A study on the stage graph: subclasses set ``study`` (the registered name) and ``profiles`` (name ->
     profile dataclass with a ``name`` field) and implement :meth:`stages`.
 
     ``run()`` runs the graph plus the report stage into ``out`` and copies ``report.md`` / ``report.json`` to
     ``out``; :func:`lerobot_safety.reproduce.suite.reproduce_all` runs several studies' :meth:`graph` together.
+    With more than one job, the computing stages each run in a worker process of their own (side by side),
+    except the report and the stages named in :attr:`in_process`.
     """
 
     study: ClassVar[str]
     profiles: ClassVar[Mapping[str, Any]]
     configs: ClassVar[Path]  # the study's shipped ``configs/`` folder
+    in_process: ClassVar[tuple[str, ...]] = ()  # quick local stages not worth a worker process's start
 
     def __init__(self, out: str | Path, profile: str = "cpu", seed: int = 0, device: str | None = None,
                  progress: bool = True, jobs: int | None = None):
@@ -178,7 +193,11 @@ class PipelineStudy:
     def graph(self, start: float | None = None) -> list[Stage]:
         """:meth:`stages` plus the report stage, which waits for all of them; elapsed time counts from ``start``."""
         self._start = time.perf_counter() if start is None else start
-        stages = self.stages()
+        rebuild = Rebuild("lerobot_safety.reproduce.base:rebuild_study",
+                          {"study": self.study, "out": str(self.out), "profile": self.profile.name, "seed": self.seed,
+                           "device": self.device, "jobs": self.jobs, "progress": self.progress})
+        stages = [replace(s, rebuild=rebuild) if s.local and s.name not in self.in_process else s
+                  for s in self.stages()]
         return [*stages, Stage("report", self.stage_report, self._params(time=time.time()),
                                inputs=tuple(s.name for s in stages))]
 
@@ -192,7 +211,7 @@ class PipelineStudy:
 
     def run(self) -> Path:
         share_threads(self.jobs)
-        self.pipeline.run_all(self.graph(), jobs=self.jobs)
+        self.pipeline.run_all(self.graph(), jobs=self.jobs, workers=self.jobs > 1)
         return self.finish()
 
 

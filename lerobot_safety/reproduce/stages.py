@@ -9,9 +9,11 @@ rerun never trusts half-written output.
 
 :meth:`Pipeline.run_all` runs a list of :class:`Stage` specs as a dependency graph: stages whose inputs
 are done start as soon as a slot is free, up to ``jobs`` at once. Stages that only wait on a subprocess
-(``lerobot-train``) may overlap; stages that compute in this process (``local=True``: evaluation,
-diagnostics) never overlap each other, so global RNG state and torch threads are theirs alone and the same
-seed gives the same numbers whatever ``jobs`` is.
+(``lerobot-train``) may overlap. Stages that compute (``local=True``: datasets, evaluations, diagnostics)
+either run in this process, never two at once, or, with ``workers=True`` and a :class:`Rebuild` recipe, each
+in a worker process of its own (:mod:`lerobot_safety.reproduce.worker`), where they may overlap. Either way
+global RNG state and torch threads are a stage's alone, so the same seed gives the same numbers whatever
+``jobs`` is.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
@@ -53,6 +57,15 @@ class StageResult:
     data: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Rebuild:
+    """How a worker process gets a stage back: ``target`` (``"package.module:function"``) called with the
+    JSON-able ``kwargs`` returns ``(pipeline, stages)``, the same graph with the same stage parameters."""
+
+    target: str
+    kwargs: dict[str, Any]
+
+
 @dataclass
 class Stage:
     """One node of a pipeline graph (see :meth:`Pipeline.run_all`)."""
@@ -61,7 +74,12 @@ class Stage:
     fn: Callable[[Path], tuple[str, dict[str, Any]]]
     params: dict[str, Any]
     inputs: tuple[str, ...] = ()
-    local: bool = True  # computes in this process (False: mostly waits on a subprocess)
+    local: bool = True  # computes itself (False: mostly waits on a subprocess)
+    rebuild: Rebuild | None = None  # set: a local stage may compute in a worker process of its own
+
+
+class StageWorkerError(RuntimeError):
+    """A stage's worker process failed, or wrote something other than the stage this process asked for."""
 
 
 class Pipeline:
@@ -73,25 +91,95 @@ class Pipeline:
         self.log = log
         self.results: dict[str, StageResult] = {}
 
-    def run_all(self, stages: Sequence[Stage], jobs: int = 1) -> dict[str, StageResult]:
-        """Run every stage once its inputs are done, up to ``jobs`` at once (local stages one at a time).
+    def run_all(self, stages: Sequence[Stage], jobs: int = 1, workers: bool = False) -> dict[str, StageResult]:
+        """Run every stage once its inputs are done, up to ``jobs`` at once (see :func:`run_graph`).
 
         On a failure no new stage starts; running ones finish, then the first error is raised.
         """
-        run_graph([(self, s) for s in stages], jobs=jobs)
+        run_graph([(self, s) for s in stages], jobs=jobs, workers=workers)
         return self.results
 
-    def _valid(self, folder: Path, key: str) -> dict | None:
+    @staticmethod
+    def _checked_manifest(folder: Path) -> dict | None:
+        """A finished stage folder's manifest, if every file still matches its checksum."""
         manifest_file = folder / MANIFEST
         if not manifest_file.is_file():
             return None
         try:
             manifest = json.loads(manifest_file.read_text())
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, UnicodeDecodeError):
             return None
-        if manifest.get("key") != key or manifest.get("files") != folder_checksums(folder):
+        if not isinstance(manifest, dict) or manifest.get("files") != folder_checksums(folder):
             return None
         return manifest
+
+    def _valid(self, folder: Path, key: str) -> dict | None:
+        manifest = self._checked_manifest(folder)
+        return manifest if manifest is not None and manifest.get("key") == key else None
+
+    def key(self, name: str, params: dict[str, Any], inputs: tuple[str, ...] = ()) -> str:
+        """A stage's cache key: its parameters and the file digests of the stages it reads (run first)."""
+        missing = [i for i in inputs if i not in self.results]
+        if missing:
+            raise RuntimeError(f"stage {name!r} needs {missing} to have run first")
+        return _digest({"params": params, "inputs": {i: self.results[i].data.get("_key") for i in inputs}})
+
+    def _up_to_date(self, name: str, key: str) -> StageResult | None:
+        final = self.out / name
+        manifest = self._valid(final, key) if final.is_dir() else None
+        if manifest is None:
+            return None
+        result = StageResult(name, final, True, manifest["wall_s"], manifest["summary"],
+                             {**manifest["data"], "_key": manifest["files_digest"]})
+        self.log(f"[{name}] up to date, skipped ({manifest['wall_s']:.0f} s when run): {manifest['summary']}")
+        self.results[name] = result
+        return result
+
+    def adopt(self, name: str, files_digest: str) -> StageResult:
+        """Take a stage another process has finished as this pipeline's result, after checking its files still
+        match their checksums and their digest is ``files_digest`` (what that process recorded)."""
+        final = self.out / name
+        manifest = self._checked_manifest(final) if final.is_dir() else None
+        if manifest is None or manifest.get("files_digest") != files_digest:
+            raise StageWorkerError(f"stage {name!r} in {self.out} is missing or changed since it finished")
+        result = StageResult(name, final, True, manifest["wall_s"], manifest["summary"],
+                             {**manifest["data"], "_key": files_digest})
+        self.results[name] = result
+        return result
+
+    def run_in_worker(self, stage: Stage) -> StageResult:
+        """Run ``stage`` like :meth:`run`, but compute it in a fresh worker process that rebuilds it from
+        ``stage.rebuild`` (:mod:`lerobot_safety.reproduce.worker`); its result is then checked and adopted here.
+
+        The worker inherits this process's environment, stdout and stderr (progress bars). Raises
+        :class:`StageWorkerError` with the worker's traceback if it fails.
+        """
+        if stage.rebuild is None:
+            raise ValueError(f"stage {stage.name!r} has no rebuild recipe: it can only run in this process")
+        key = self.key(stage.name, stage.params, stage.inputs)
+        done = self._up_to_date(stage.name, key)
+        if done is not None:
+            return done
+        error_file = self.out / f".worker-{stage.name}.error"
+        error_file.unlink(missing_ok=True)
+        request = {"target": stage.rebuild.target, "kwargs": stage.rebuild.kwargs, "stage": stage.name, "key": key,
+                   "inputs": {i: self.results[i].data["_key"] for i in stage.inputs}}
+        code = subprocess.call([sys.executable, "-m", "lerobot_safety.reproduce.worker",
+                                json.dumps(request, default=str), str(error_file)])
+        if code != 0:
+            detail = error_file.read_text() if error_file.is_file() else "(it wrote no traceback)"
+            error_file.unlink(missing_ok=True)
+            raise StageWorkerError(f"stage {stage.name!r} failed in its worker process (exit {code}):\n{detail}")
+        final = self.out / stage.name
+        manifest = self._valid(final, key) if final.is_dir() else None
+        if manifest is None:
+            raise StageWorkerError(f"the worker of stage {stage.name!r} finished but left no valid result for the "
+                                   "key this process expects")
+        result = StageResult(stage.name, final, False, manifest["wall_s"], manifest["summary"],
+                             {**manifest["data"], "_key": manifest["files_digest"]})
+        self.log(f"[{stage.name}] done in {manifest['wall_s']:.0f} s (worker process): {manifest['summary']}")
+        self.results[stage.name] = result
+        return result
 
     def run(
         self,
@@ -102,17 +190,10 @@ class Pipeline:
     ) -> StageResult:
         """Run ``fn(tmp_folder) -> (one-line summary, json-able data)`` unless a valid result exists."""
         final = self.out / name
-        missing = [i for i in inputs if i not in self.results]
-        if missing:
-            raise RuntimeError(f"stage {name!r} needs {missing} to have run first")
-        key = _digest({"params": params, "inputs": {i: self.results[i].data.get("_key") for i in inputs}})
-        manifest = self._valid(final, key) if final.is_dir() else None
-        if manifest is not None:
-            result = StageResult(name, final, True, manifest["wall_s"], manifest["summary"],
-                                 {**manifest["data"], "_key": manifest["files_digest"]})
-            self.log(f"[{name}] up to date, skipped ({manifest['wall_s']:.0f} s when run): {manifest['summary']}")
-            self.results[name] = result
-            return result
+        key = self.key(name, params, inputs)
+        done = self._up_to_date(name, key)
+        if done is not None:
+            return done
         partial = self.out / f".partial-{name}"
         if final.exists() or final.is_symlink():
             _check_own_stage(final)
@@ -139,12 +220,14 @@ class Pipeline:
         return result
 
 
-def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1) -> None:
+def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1, workers: bool = False) -> None:
     """Run the stages of one or several pipelines as one graph (``lerobot-safety reproduce all``).
 
     A stage's inputs name stages of its own pipeline. Stages whose inputs are done start as soon as a slot
-    is free, up to ``jobs`` at once; ``local`` stages (which compute in this process) never overlap each
-    other, whichever pipeline they belong to, so global RNG state and torch threads are theirs alone.
+    is free, up to ``jobs`` at once. With ``workers``, a ``local`` stage that has a :class:`Rebuild` recipe
+    computes in a worker process of its own and may overlap other stages of any kind; the other ``local``
+    stages compute in this process and never overlap each other, whichever pipeline they belong to, so
+    global RNG state and torch threads are theirs alone.
     On a failure no new stage starts; running ones finish, then the first error is raised.
     """
     for pipeline in {id(p): p for p, _ in nodes}.values():
@@ -168,10 +251,13 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1) -> None:
                     if len(running) >= slots:
                         break
                     pipeline, stage = node
-                    if stage.local and any(s.local for _, s in running.values()):
+                    if _here(stage, workers) and any(_here(s, workers) for _, s in running.values()):
                         continue
                     pending.remove(node)
-                    running[pool.submit(pipeline.run, stage.name, stage.fn, stage.params, stage.inputs)] = node
+                    if stage.local and not _here(stage, workers):
+                        running[pool.submit(pipeline.run_in_worker, stage)] = node
+                    else:
+                        running[pool.submit(pipeline.run, stage.name, stage.fn, stage.params, stage.inputs)] = node
             if not running:
                 if error is None and pending:
                     raise RuntimeError(f"pipeline stuck: {[s.name for _, s in pending]} wait on stages that never ran")
@@ -183,6 +269,11 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1) -> None:
                     error = future.exception()
     if error is not None:
         raise error
+
+
+def _here(stage: Stage, workers: bool) -> bool:
+    """Whether ``stage`` computes in this process (and so may not overlap another one that does)."""
+    return stage.local and not (workers and stage.rebuild is not None)
 
 
 def _dependent_counts(stages: Sequence[Stage]) -> dict[str, int]:

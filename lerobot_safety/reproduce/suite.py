@@ -42,7 +42,7 @@ def reproduce_all(out: str | Path, profile: str = "cpu", seed: int = 0, device: 
     jobs = jobs or default_jobs(built[0].device)
     share_threads(jobs)
     start = time.perf_counter()
-    run_graph([(b.pipeline, stage) for b in built for stage in b.graph(start)], jobs=jobs)
+    run_graph([(b.pipeline, stage) for b in built for stage in b.graph(start)], jobs=jobs, workers=jobs > 1)
     reports = {b.study: b.finish() for b in built}
     return write_index(out, built, reports, profile, elapsed_s=time.perf_counter() - start)
 
@@ -51,7 +51,8 @@ def write_index(out: Path, built: list[PipelineStudy], reports: dict[str, Path],
                 elapsed_s: float) -> Path:
     md = [f"# lerobot_safety case studies (profile `{profile}`)", "",
           ("Each study's report holds its tables, plots and the method's expected findings; its stages ran on one "
-          "graph with the other studies' stages (trainings side by side, evaluations one at a time)."), "",
+          "graph with the other studies' stages (trainings and evaluations side by side, each in a process of "
+          "its own)."), "",
           "| study | report | its stages' wall time (sum) | done after |", "|---|---|---|---|"]
     index: dict = {"profile": profile, "elapsed_wall_time_s": elapsed_s, "studies": {}}
     for study in built:

@@ -197,6 +197,7 @@ class RicePouringStudy(PipelineStudy):
     study = "rice_pouring"
     profiles = PROFILES
     configs = CONFIGS
+    in_process = ("comparison",)  # reads the MPS stages' JSON: seconds
 
     def _env_cfg(self, fill: str):
         from lerobot_safety.envs.rice_pouring import RicePouringEnv
@@ -410,7 +411,8 @@ class RicePouringStudy(PipelineStudy):
 
     # ------------------------------------------------------------------ run
     def stages(self) -> list[Stage]:
-        """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
+        """The study as a graph: trainings (subprocesses) and, with more than one job, evaluations (worker
+        processes) overlap."""
         graph = [Stage("dataset", self.stage_dataset, self._params())]
         phases = (("encoder", "encoder"),) if self._conv_encoders() else ()
         phases += (("world_model", "wm"), ("failure_head", "head"))

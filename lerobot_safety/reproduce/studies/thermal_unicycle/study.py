@@ -209,7 +209,8 @@ class ThermalUnicycleStudy(WorldModelStudy):
 
     # ------------------------------------------------------------------ run
     def stages(self) -> list[Stage]:
-        """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
+        """The study as a graph: trainings (subprocesses) and, with more than one job, evaluations (worker
+        processes) overlap."""
         wms = tuple(f"wm_{v}" for v in VARIANTS)
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
         wm_hj = self.world_model_stages()

@@ -162,6 +162,7 @@ class WaxMeltingStudy(WorldModelStudy):
     study = "wax_melting"
     profiles = PROFILES
     configs = CONFIGS
+    in_process = ("must_hold",)  # reads the diagnostics' and closed loop's JSON: seconds
     evaluation_split = "evaluation"
     strips = 1  # one sequence per model (the same one for all: a window whose labels change)
     closed_loop_rate = "lift"
@@ -215,7 +216,8 @@ class WaxMeltingStudy(WorldModelStudy):
 
     # ------------------------------------------------------------------ run
     def stages(self) -> list[Stage]:
-        """The study as a graph: trainings (subprocesses) overlap; evaluations run one at a time."""
+        """The study as a graph: trainings (subprocesses) and, with more than one job, evaluations (worker
+        processes) overlap."""
         wms = tuple(f"wm_{v}" for v in VARIANTS)
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
         return [Stage("dataset", self.stage_dataset, self._params()), *self.world_model_stages(),
