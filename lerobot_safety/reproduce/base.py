@@ -98,12 +98,16 @@ def share_threads(jobs: int) -> None:
         threadpool_limits(limits=share, user_api="blas")
 
 
-def rebuild_study(study: str, out: str, profile: str, seed: int, device: str, jobs: int,
+def rebuild_study(module: str, study: str, out: str, profile: str, seed: int, device: str, jobs: int,
                   progress: bool) -> tuple[Pipeline, list[Stage]]:
     """A registered study's pipeline and graph, as a stage's worker process rebuilds them
-    (:class:`~lerobot_safety.reproduce.stages.Rebuild`); the worker's threads get the same share as here."""
-    import lerobot_safety.reproduce.studies  # noqa: F401  (the built-in studies register at import)
+    (:class:`~lerobot_safety.reproduce.stages.Rebuild`): importing ``module`` registers the study (its
+    :attr:`PipelineStudy.registered_by`); the worker's threads get the same share as here."""
+    import importlib
+
     from lerobot_safety.registry import get_study
+
+    importlib.import_module(module)
 
     built = get_study(study).build(Path(out), profile=profile, seed=seed, device=device, jobs=jobs, progress=progress)
     share_threads(built.jobs)
@@ -116,14 +120,18 @@ class PipelineStudy:
 
     ``run()`` runs the graph plus the report stage into ``out`` and copies ``report.md`` / ``report.json`` to
     ``out``; :func:`lerobot_safety.reproduce.suite.reproduce_all` runs several studies' :meth:`graph` together.
-    With more than one job, the computing stages each run in a worker process of their own (side by side),
-    except the report and the stages named in :attr:`in_process`.
+    With more than one job, and a study that a fresh process can register (:attr:`registered_by`), the
+    computing stages each run in a worker process of their own (side by side), except the report and the
+    stages named in :attr:`in_process`; otherwise they compute in this process, one at a time.
     """
 
     study: ClassVar[str]
     profiles: ClassVar[Mapping[str, Any]]
     configs: ClassVar[Path]  # the study's shipped ``configs/`` folder
     in_process: ClassVar[tuple[str, ...]] = ()  # quick local stages not worth a worker process's start
+    # The module whose import registers this study (``register_study`` at import), so that a worker process
+    # can rebuild its stages; None (e.g. a study registered inside a function): its stages stay in this process
+    registered_by: ClassVar[str | None] = None
 
     def __init__(self, out: str | Path, profile: str = "cpu", seed: int = 0, device: str | None = None,
                  progress: bool = True, jobs: int | None = None):
@@ -193,11 +201,13 @@ class PipelineStudy:
     def graph(self, start: float | None = None) -> list[Stage]:
         """:meth:`stages` plus the report stage, which waits for all of them; elapsed time counts from ``start``."""
         self._start = time.perf_counter() if start is None else start
-        rebuild = Rebuild("lerobot_safety.reproduce.base:rebuild_study",
-                          {"study": self.study, "out": str(self.out), "profile": self.profile.name, "seed": self.seed,
-                           "device": self.device, "jobs": self.jobs, "progress": self.progress})
-        stages = [replace(s, rebuild=rebuild) if s.local and s.name not in self.in_process else s
-                  for s in self.stages()]
+        stages = self.stages()
+        if self.registered_by is not None:
+            rebuild = Rebuild("lerobot_safety.reproduce.base:rebuild_study",
+                              {"module": self.registered_by, "study": self.study, "out": str(self.out),
+                               "profile": self.profile.name, "seed": self.seed, "device": self.device,
+                               "jobs": self.jobs, "progress": self.progress})
+            stages = [replace(s, rebuild=rebuild) if s.local and s.name not in self.in_process else s for s in stages]
         return [*stages, Stage("report", self.stage_report, self._params(time=time.time()),
                                inputs=tuple(s.name for s in stages))]
 

@@ -157,3 +157,32 @@ def test_a_stage_without_a_recipe_cannot_go_to_a_worker(tmp_path):
     with pytest.raises(ValueError, match="no rebuild recipe"):
         Pipeline(tmp_path, log=lambda m: None).run_in_worker(Stage("x", lambda tmp: ("x", {}), {}))
     assert Rebuild("m:f", {}).target == "m:f"
+
+
+def test_a_built_in_study_sends_its_computing_stages_to_workers_and_an_unregistrable_one_does_not(tmp_path):
+    """Only a study whose module registers it at import can be rebuilt by a fresh process (a study registered
+    inside a function, e.g. a test fixture, cannot); the report always stays here."""
+    import importlib
+
+    from lerobot_safety.registry import get_study
+    from lerobot_safety.reproduce.base import rebuild_study
+    from lerobot_safety.reproduce.studies.thermal_unicycle.study import ThermalUnicycleStudy
+
+    study = ThermalUnicycleStudy(tmp_path, profile="tiny", device="cpu", progress=False, jobs=2)
+    graph = study.graph()
+    local = {s.name for s in graph if s.local}
+    sent = {s.name for s in graph if s.rebuild is not None}
+    assert sent == local - {"report"} and {"dataset", "diagnostics", "closed_loop", "mps"} <= sent
+    modules = {s.rebuild.kwargs["module"] for s in graph if s.rebuild is not None}
+    assert modules == {"lerobot_safety.reproduce.studies.thermal_unicycle"}
+    assert get_study(importlib.import_module(modules.pop()).STUDY_SPEC.name).build is ThermalUnicycleStudy
+    # what a worker rebuilds has the same parameters stage by stage
+    pipeline, rebuilt = rebuild_study(**next(s.rebuild.kwargs for s in graph if s.rebuild is not None))
+    assert pipeline.out == study.out
+    assert {s.name: s.params for s in rebuilt if s.name != "report"} == {
+        s.name: s.params for s in graph if s.name != "report"}
+
+    class Unregistrable(ThermalUnicycleStudy):
+        registered_by = None
+
+    assert all(s.rebuild is None for s in Unregistrable(tmp_path, profile="tiny", device="cpu", jobs=2).graph())

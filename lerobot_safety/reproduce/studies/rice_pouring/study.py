@@ -197,6 +197,7 @@ class RicePouringStudy(PipelineStudy):
     study = "rice_pouring"
     profiles = PROFILES
     configs = CONFIGS
+    registered_by = __package__  # its __init__ registers the study
     in_process = ("comparison",)  # reads the MPS stages' JSON: seconds
 
     def _env_cfg(self, fill: str):

@@ -108,6 +108,7 @@ class ThermalUnicycleStudy(WorldModelStudy):
     study = "thermal_unicycle"
     profiles = PROFILES
     configs = CONFIGS
+    registered_by = __package__  # its __init__ registers the study
     evaluation_split = "heldout"
     closed_loop_rate = "escape"
 

@@ -162,6 +162,7 @@ class WaxMeltingStudy(WorldModelStudy):
     study = "wax_melting"
     profiles = PROFILES
     configs = CONFIGS
+    registered_by = __package__  # its __init__ registers the study
     in_process = ("must_hold",)  # reads the diagnostics' and closed loop's JSON: seconds
     evaluation_split = "evaluation"
     strips = 1  # one sequence per model (the same one for all: a window whose labels change)
