@@ -124,28 +124,27 @@ class Pipeline:
             raise RuntimeError(f"stage {name!r} needs {missing} to have run first")
         return _digest({"params": params, "inputs": {i: self.results[i].data.get("_key") for i in inputs}})
 
-    def _up_to_date(self, name: str, key: str) -> StageResult | None:
-        final = self.out / name
-        manifest = self._valid(final, key) if final.is_dir() else None
-        if manifest is None:
-            return None
-        result = StageResult(name, final, True, manifest["wall_s"], manifest["summary"],
+    def _take(self, name: str, manifest: dict, skipped: bool) -> StageResult:
+        """Record the finished stage ``name`` (its checked ``manifest``) as this pipeline's result."""
+        result = StageResult(name, self.out / name, skipped, manifest["wall_s"], manifest["summary"],
                              {**manifest["data"], "_key": manifest["files_digest"]})
-        self.log(f"[{name}] up to date, skipped ({manifest['wall_s']:.0f} s when run): {manifest['summary']}")
         self.results[name] = result
         return result
+
+    def _up_to_date(self, name: str, key: str) -> StageResult | None:
+        manifest = self._valid(self.out / name, key)
+        if manifest is None:
+            return None
+        self.log(f"[{name}] up to date, skipped ({manifest['wall_s']:.0f} s when run): {manifest['summary']}")
+        return self._take(name, manifest, skipped=True)
 
     def adopt(self, name: str, files_digest: str) -> StageResult:
         """Take a stage another process has finished as this pipeline's result, after checking its files still
         match their checksums and their digest is ``files_digest`` (what that process recorded)."""
-        final = self.out / name
-        manifest = self._checked_manifest(final) if final.is_dir() else None
+        manifest = self._checked_manifest(self.out / name)
         if manifest is None or manifest.get("files_digest") != files_digest:
             raise StageWorkerError(f"stage {name!r} in {self.out} is missing or changed since it finished")
-        result = StageResult(name, final, True, manifest["wall_s"], manifest["summary"],
-                             {**manifest["data"], "_key": files_digest})
-        self.results[name] = result
-        return result
+        return self._take(name, manifest, skipped=True)
 
     def run_in_worker(self, stage: Stage) -> StageResult:
         """Run ``stage`` like :meth:`run`, but compute it in a fresh worker process that rebuilds it from
@@ -170,16 +169,12 @@ class Pipeline:
             detail = error_file.read_text() if error_file.is_file() else "(it wrote no traceback)"
             error_file.unlink(missing_ok=True)
             raise StageWorkerError(f"stage {stage.name!r} failed in its worker process (exit {code}):\n{detail}")
-        final = self.out / stage.name
-        manifest = self._valid(final, key) if final.is_dir() else None
+        manifest = self._valid(self.out / stage.name, key)
         if manifest is None:
             raise StageWorkerError(f"the worker of stage {stage.name!r} finished but left no valid result for the "
                                    "key this process expects")
-        result = StageResult(stage.name, final, False, manifest["wall_s"], manifest["summary"],
-                             {**manifest["data"], "_key": manifest["files_digest"]})
         self.log(f"[{stage.name}] done in {manifest['wall_s']:.0f} s (worker process): {manifest['summary']}")
-        self.results[stage.name] = result
-        return result
+        return self._take(stage.name, manifest, skipped=False)
 
     def run(
         self,
