@@ -1,0 +1,73 @@
+"""Embed a saved episode's images in one Arrow pass instead of one ``datasets.map`` call per frame.
+
+LeRobot 0.6's ``DatasetWriter._save_episode_data`` turns the PNG files of an episode into bytes stored in
+the parquet table with ``io_utils.embed_images``, which runs ``datasets.Dataset.map(embed_table_storage,
+batched=False)``: one map call per frame, each rebuilding the Arrow schema and features, plus a dill
+fingerprint of the map. At 32 px that bookkeeping, not the PNG reading, is most of the time a simulated
+recording spends saving an episode.
+
+:func:`embed_images_at_once` applies the same ``embed_table_storage`` to the episode's whole table at once.
+The table it returns holds exactly the values of the original (same schema, same image bytes), so the
+parquet files written from it are the same (``tests/data/test_episode_embedding.py`` compares them byte
+for byte with LeRobot's own path and fails loudly if LeRobot changes the function it replaces).
+:func:`install` puts it in place of the name ``embed_images`` in ``lerobot.datasets.dataset_writer``; it is
+installed when :mod:`lerobot_safety.data` is imported (so ``lerobot-record`` with our plugins benefits too)
+and can be turned off with ``LEROBOT_SAFETY_EPISODE_EMBEDDING=0``. This module is the one place that knows
+how LeRobot embeds episode images.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+
+logger = logging.getLogger(__name__)
+
+_MARK = "_lerobot_safety_embed_at_once"
+ENV_SWITCH = "LEROBOT_SAFETY_EPISODE_EMBEDDING"
+
+
+def embed_images_at_once(dataset):
+    """Drop-in for ``lerobot.datasets.io_utils.embed_images``: the same table, embedded in one pass."""
+    import datasets
+    from datasets.table import InMemoryTable, embed_table_storage
+
+    if dataset._indices is not None:  # a selected / shuffled view: leave it to the original
+        return embed_images_at_once.original(dataset)
+    embedded = embed_table_storage(dataset.data.table)
+    # A fingerprint derived from the input's, instead of one hashed from the whole table (dill-pickling every
+    # image), which would cost as much as the embedding itself.
+    fingerprint = hashlib.sha256(f"{dataset._fingerprint}:embedded".encode()).hexdigest()[:16]
+    out = datasets.Dataset(InMemoryTable(embedded), info=dataset.info.copy(), split=dataset.split,
+                           fingerprint=fingerprint)
+    return out.with_format(**dataset.format)
+
+
+def install() -> bool:
+    """Patch LeRobot's episode writer (idempotent). Returns whether the one-pass embedding is active."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return False
+    try:
+        from lerobot.datasets import dataset_writer
+    except ImportError:  # another LeRobot layout: leave it alone
+        logger.debug("lerobot.datasets.dataset_writer not found; one-pass image embedding not installed")
+        return False
+    current = getattr(dataset_writer, "embed_images", None)
+    if current is None:
+        return False
+    if getattr(current, _MARK, False):
+        return True
+    embed_images_at_once.original = current  # type: ignore[attr-defined]
+    setattr(embed_images_at_once, _MARK, True)
+    dataset_writer.embed_images = embed_images_at_once
+    return True
+
+
+def uninstall() -> None:
+    """Restore LeRobot's original function (used by the equivalence test)."""
+    from lerobot.datasets import dataset_writer
+
+    current = dataset_writer.embed_images
+    if getattr(current, _MARK, False):
+        dataset_writer.embed_images = current.original
