@@ -11,6 +11,14 @@ On a CPU that makes world-model training data-bound (about 40 ms per window at 3
 exactly those of the original (tested against it); the cost is never higher, because the original
 already formats whole rows per key. It is installed when the plugin package is imported (so
 ``lerobot-train`` benefits) and can be turned off with ``LEROBOT_SAFETY_GROUPED_QUERIES=0``.
+
+Overlapping windows read each frame several times (a 16-frame window per sample: every frame about 16 times
+per pass over the data), and decoding a PNG into a float tensor is most of a window's cost. So the decoded
+frames of image columns are also kept per reader (one per data-loader worker), up to
+``LEROBOT_SAFETY_FRAME_CACHE_MB`` (default :data:`DEFAULT_FRAME_CACHE_MB`; ``0`` turns it off; once full,
+further frames are decoded each time). Frames come from the same formatting transform, fetched through a
+view holding only the image columns, so the tensors are those of the original; the windows handed out are
+stacked copies, never the cached tensors themselves.
 """
 
 from __future__ import annotations
@@ -24,7 +32,55 @@ import torch
 logger = logging.getLogger(__name__)
 
 _MARK = "_lerobot_safety_grouped"
+_CACHE_ATTR = "_lerobot_safety_frame_cache"
 ENV_SWITCH = "LEROBOT_SAFETY_GROUPED_QUERIES"
+
+
+DEFAULT_FRAME_CACHE_MB = 1024
+CACHE_SWITCH = "LEROBOT_SAFETY_FRAME_CACHE_MB"
+
+
+class _FrameCache:
+    """Decoded frames of one HF dataset's image columns, within a byte budget."""
+
+    def __init__(self, hf_dataset: Any, image_columns: list[str], budget_bytes: int):
+        self.hf_dataset = hf_dataset  # (identity: a reloaded dataset gets a new cache)
+        self.images = hf_dataset.select_columns(image_columns)
+        others = [c for c in hf_dataset.column_names if c not in image_columns]
+        self.others = hf_dataset.select_columns(others) if others else None
+        self.frames: dict[tuple[str, int], torch.Tensor] = {}
+        self.budget, self.used = budget_bytes, 0
+
+    def rows(self, relative: list[int], keys: list[str]) -> dict[str, list[torch.Tensor]]:
+        image_keys = [k for k in keys if k in self.images.column_names]
+        rows: dict[str, list] = {}
+        other_keys = [k for k in keys if k not in image_keys]
+        if other_keys:
+            rows.update(self.others[relative])
+        if image_keys:
+            missing = sorted({i for i in relative for k in image_keys if (k, i) not in self.frames})
+            fetched = self.images[missing] if missing else {}
+            decoded = {(k, i): fetched[k][j] for k in image_keys for j, i in enumerate(missing)}
+            for (k, i), frame in decoded.items():
+                size = frame.element_size() * frame.nelement()
+                if self.used + size <= self.budget:
+                    self.frames[(k, i)] = frame
+                    self.used += size
+            for k in image_keys:
+                rows[k] = [self.frames[(k, i)] if (k, i) in self.frames else decoded[(k, i)] for i in relative]
+        return rows
+
+
+def _frame_cache(reader: Any) -> _FrameCache | None:
+    budget_mb = float(os.environ.get(CACHE_SWITCH, DEFAULT_FRAME_CACHE_MB))
+    image_columns = [k for k in reader._meta.image_keys if k in reader.hf_dataset.column_names]
+    if budget_mb <= 0 or not image_columns:
+        return None
+    cache = reader.__dict__.get(_CACHE_ATTR)
+    if cache is None or cache.hf_dataset is not reader.hf_dataset:
+        cache = _FrameCache(reader.hf_dataset, image_columns, int(budget_mb * 2**20))
+        setattr(reader, _CACHE_ATTR, cache)
+    return cache
 
 
 def grouped_query_hf_dataset(self: Any, query_indices: dict[str, list[int]]) -> dict[str, torch.Tensor]:
@@ -35,9 +91,10 @@ def grouped_query_hf_dataset(self: Any, query_indices: dict[str, list[int]]) -> 
             continue
         relative = q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[i] for i in q_idx]
         groups.setdefault(tuple(relative), []).append(key)
+    cache = _frame_cache(self) if groups else None
     result: dict[str, torch.Tensor] = {}
     for relative, keys in groups.items():
-        rows = self.hf_dataset[list(relative)]
+        rows = self.hf_dataset[list(relative)] if cache is None else cache.rows(list(relative), keys)
         for key in keys:
             result[key] = torch.stack(rows[key])
     return result

@@ -171,13 +171,18 @@ def test_summary(tiny_unicycle_dataset):
 
 
 @pytest.mark.parametrize("episodes", [None, [1, 4, 6]])
-def test_grouped_window_queries_return_exactly_lerobots_windows(tiny_unicycle_dataset, episodes):
+@pytest.mark.parametrize("cache_mb", ["0", "64"])
+def test_grouped_window_queries_return_exactly_lerobots_windows(tiny_unicycle_dataset, episodes, cache_mb,
+                                                                monkeypatch):
     """The installed grouped query gives the same tensors as LeRobot's per-key query, with fewer decodes,
     for windows that share indices (world models), mixed windows (diffusion: 1 obs frame, 16 actions),
-    padding at episode ends and episode-filtered datasets (relative indices)."""
+    padding at episode ends and episode-filtered datasets (relative indices), with and without the frame
+    cache."""
     from lerobot.datasets.dataset_reader import DatasetReader
 
     from lerobot_safety.data import window_queries
+
+    monkeypatch.setenv(window_queries.CACHE_SWITCH, cache_mb)
 
     assert window_queries.install() and getattr(DatasetReader._query_hf_dataset, "_lerobot_safety_grouped", False)
     keys = list(EXPECTED)
@@ -204,8 +209,10 @@ def test_grouped_window_queries_return_exactly_lerobots_windows(tiny_unicycle_da
                 else:
                     assert a[k] == b[k], k
         assert decodes < original_decodes
-        if deltas is same:  # 2 image columns: 6 frames each for the window + the current row, nothing more
+        if deltas is same and cache_mb == "0":  # 2 image columns: 6 frames each + the current row, nothing more
             assert decodes == 2 * 6 + 2
+        elif deltas is same:  # picks[2]'s window was decoded above: only LeRobot's current row is decoded again
+            assert decodes == 2
 
 
 def _count_image_decodes(fn) -> int:
@@ -223,3 +230,42 @@ def _count_image_decodes(fn) -> int:
     with mock.patch.object(Image, "decode_example", counting):
         fn()
     return len(calls)
+
+
+def test_frame_cache_decodes_each_frame_once_within_its_budget(tiny_unicycle_dataset, monkeypatch):
+    """Overlapping windows decode each image frame once; over the byte budget, frames are decoded each time;
+    the windows equal LeRobot's either way, and a reloaded dataset gets a new cache."""
+    from lerobot_safety.data import window_queries
+
+    assert window_queries.install()
+    keys = list(EXPECTED)
+    fps = LeRobotDataset(f"local/{tiny_unicycle_dataset.name}", root=tiny_unicycle_dataset).fps
+    deltas = {k: [i / fps for i in range(4)] for k in keys}
+
+    def windows(cache_mb):
+        monkeypatch.setenv(window_queries.CACHE_SWITCH, cache_mb)
+        ds = LeRobotDataset(f"local/{tiny_unicycle_dataset.name}", root=tiny_unicycle_dataset,
+                            delta_timestamps=deltas, episodes=[0])
+        n = len(ds)
+        decodes = _count_image_decodes(lambda: [ds[i] for i in range(n)])
+        return ds, [ds[i] for i in range(n)], decodes, n
+
+    ds, cached, decodes, n = windows("64")
+    # every frame of the episode once per image column, plus LeRobot's current-row fetch (2 per item)
+    assert decodes == 2 * n + 2 * n
+    cache = ds.reader._lerobot_safety_frame_cache
+    assert len(cache.frames) == 2 * n and cache.used == 2 * n * 3 * 16 * 16 * 4
+    frame_bytes = 3 * 16 * 16 * 4
+    _, tight, tight_decodes, _ = windows(str(5 * frame_bytes / 2**20))  # room for 5 frames only
+    _, plain, plain_decodes, _ = windows("0")
+    assert plain_decodes == 2 * 4 * n + 2 * n and decodes < tight_decodes < plain_decodes
+    for a, b, c in zip(cached, tight, plain, strict=True):
+        for k in keys:
+            assert torch.equal(a[k], c[k]) and torch.equal(b[k], c[k]), k
+    # the handed-out windows are copies: changing one leaves the cache (and the next window) intact
+    cached[0]["observation.images.rgb"].zero_()
+    assert torch.equal(ds[0]["observation.images.rgb"], plain[0]["observation.images.rgb"])
+    monkeypatch.setenv(window_queries.CACHE_SWITCH, "64")
+    ds.reader.hf_dataset = ds.reader._load_hf_dataset()
+    assert torch.equal(ds[1]["observation.images.ir"], plain[1]["observation.images.ir"])
+    assert ds.reader._lerobot_safety_frame_cache is not cache
