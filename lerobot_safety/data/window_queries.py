@@ -72,7 +72,11 @@ class _FrameCache:
 
 
 def _frame_cache(reader: Any) -> _FrameCache | None:
-    budget_mb = float(os.environ.get(CACHE_SWITCH, DEFAULT_FRAME_CACHE_MB))
+    value = os.environ.get(CACHE_SWITCH, str(DEFAULT_FRAME_CACHE_MB))
+    try:
+        budget_mb = float(value)
+    except ValueError:
+        raise ValueError(f"{CACHE_SWITCH} must be a number of MiB (0: no frame cache), got {value!r}") from None
     image_columns = [k for k in reader._meta.image_keys if k in reader.hf_dataset.column_names]
     if budget_mb <= 0 or not image_columns:
         return None
