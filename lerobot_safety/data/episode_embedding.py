@@ -19,12 +19,9 @@ how LeRobot embeds episode images.
 from __future__ import annotations
 
 import hashlib
-import logging
-import os
 
-logger = logging.getLogger(__name__)
+from lerobot_safety.data import lerobot_patches
 
-_MARK = "_lerobot_safety_embed_at_once"
 ENV_SWITCH = "LEROBOT_SAFETY_EPISODE_EMBEDDING"
 
 
@@ -46,28 +43,10 @@ def embed_images_at_once(dataset):
 
 def install() -> bool:
     """Patch LeRobot's episode writer (idempotent). Returns whether the one-pass embedding is active."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
-        return False
-    try:
-        from lerobot.datasets import dataset_writer
-    except ImportError:  # another LeRobot layout: leave it alone
-        logger.debug("lerobot.datasets.dataset_writer not found; one-pass image embedding not installed")
-        return False
-    current = getattr(dataset_writer, "embed_images", None)
-    if current is None:
-        return False
-    if getattr(current, _MARK, False):
-        return True
-    embed_images_at_once.original = current  # type: ignore[attr-defined]
-    setattr(embed_images_at_once, _MARK, True)
-    dataset_writer.embed_images = embed_images_at_once
-    return True
+    return lerobot_patches.install("lerobot.datasets.dataset_writer", None, "embed_images", embed_images_at_once,
+                                   ENV_SWITCH)
 
 
 def uninstall() -> None:
     """Restore LeRobot's original function (used by the equivalence test)."""
-    from lerobot.datasets import dataset_writer
-
-    current = dataset_writer.embed_images
-    if getattr(current, _MARK, False):
-        dataset_writer.embed_images = current.original
+    lerobot_patches.uninstall("lerobot.datasets.dataset_writer", None, "embed_images")

@@ -23,15 +23,13 @@ stacked copies, never the cached tensors themselves.
 
 from __future__ import annotations
 
-import logging
 import os
 from typing import Any
 
 import torch
 
-logger = logging.getLogger(__name__)
+from lerobot_safety.data import lerobot_patches
 
-_MARK = "_lerobot_safety_grouped"
 _CACHE_ATTR = "_lerobot_safety_frame_cache"
 ENV_SWITCH = "LEROBOT_SAFETY_GROUPED_QUERIES"
 
@@ -106,28 +104,10 @@ def grouped_query_hf_dataset(self: Any, query_indices: dict[str, list[int]]) -> 
 
 def install() -> bool:
     """Patch LeRobot's dataset reader (idempotent). Returns whether the grouped query is active."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
-        return False
-    try:
-        from lerobot.datasets.dataset_reader import DatasetReader
-    except ImportError:  # another LeRobot layout: leave it alone
-        logger.debug("lerobot.datasets.dataset_reader not found; grouped window queries not installed")
-        return False
-    original = getattr(DatasetReader, "_query_hf_dataset", None)
-    if original is None:
-        return False
-    if getattr(original, _MARK, False):
-        return True
-    grouped_query_hf_dataset.original = original  # type: ignore[attr-defined]
-    setattr(grouped_query_hf_dataset, _MARK, True)
-    DatasetReader._query_hf_dataset = grouped_query_hf_dataset
-    return True
+    return lerobot_patches.install("lerobot.datasets.dataset_reader", "DatasetReader", "_query_hf_dataset",
+                                   grouped_query_hf_dataset, ENV_SWITCH)
 
 
 def uninstall() -> None:
     """Restore LeRobot's original method (used by the equivalence test)."""
-    from lerobot.datasets.dataset_reader import DatasetReader
-
-    current = DatasetReader._query_hf_dataset
-    if getattr(current, _MARK, False):
-        DatasetReader._query_hf_dataset = current.original
+    lerobot_patches.uninstall("lerobot.datasets.dataset_reader", "DatasetReader", "_query_hf_dataset")

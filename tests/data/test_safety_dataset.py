@@ -184,7 +184,7 @@ def test_grouped_window_queries_return_exactly_lerobots_windows(tiny_unicycle_da
 
     monkeypatch.setenv(window_queries.CACHE_SWITCH, cache_mb)
 
-    assert window_queries.install() and getattr(DatasetReader._query_hf_dataset, "_lerobot_safety_grouped", False)
+    assert window_queries.install() and DatasetReader._query_hf_dataset is window_queries.grouped_query_hf_dataset
     keys = list(EXPECTED)
     fps = LeRobotDataset(f"local/{tiny_unicycle_dataset.name}", root=tiny_unicycle_dataset).fps
     same = {k: [i / fps for i in range(6)] for k in keys}
