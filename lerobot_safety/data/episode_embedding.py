@@ -8,12 +8,13 @@ recording spends saving an episode.
 
 :func:`embed_images_at_once` applies the same ``embed_table_storage`` to the episode's whole table at once.
 The table it returns holds exactly the values of the original (same schema, same image bytes), so the
-parquet files written from it are the same (``tests/data/test_episode_embedding.py`` compares them byte
-for byte with LeRobot's own path and fails loudly if LeRobot changes the function it replaces).
+parquet files written from it hold the same tables; only the ``datasets`` fingerprint in their schema
+metadata differs, which LeRobot's path draws at random anyway (``tests/data/test_episode_embedding.py``
+compares every table with LeRobot's own path and fails loudly if LeRobot changes the function it replaces).
 :func:`install` puts it in place of the name ``embed_images`` in ``lerobot.datasets.dataset_writer``; it is
-installed when :mod:`lerobot_safety.data` is imported (so ``lerobot-record`` with our plugins benefits too)
-and can be turned off with ``LEROBOT_SAFETY_EPISODE_EMBEDDING=0``. This module is the one place that knows
-how LeRobot embeds episode images.
+installed when :mod:`lerobot_safety.data` is imported (our recorder and writer) and can be turned off with
+``LEROBOT_SAFETY_EPISODE_EMBEDDING=0``. This module is the one place that knows how LeRobot embeds episode
+images.
 """
 
 from __future__ import annotations

@@ -61,7 +61,7 @@ class _FrameCache:
             decoded = {(k, i): fetched[k][j] for k in image_keys for j, i in enumerate(missing)}
             for (k, i), frame in decoded.items():
                 size = frame.element_size() * frame.nelement()
-                if self.used + size <= self.budget:
+                if (k, i) not in self.frames and self.used + size <= self.budget:
                     self.frames[(k, i)] = frame
                     self.used += size
             for k in image_keys:

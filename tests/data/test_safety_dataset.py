@@ -256,7 +256,9 @@ def test_frame_cache_decodes_each_frame_once_within_its_budget(tiny_unicycle_dat
     cache = ds.reader._lerobot_safety_frame_cache
     assert len(cache.frames) == 2 * n and cache.used == 2 * n * 3 * 16 * 16 * 4
     frame_bytes = 3 * 16 * 16 * 4
-    _, tight, tight_decodes, _ = windows(str(5 * frame_bytes / 2**20))  # room for 5 frames only
+    tight_ds, tight, tight_decodes, _ = windows(str(5 * frame_bytes / 2**20))  # room for 5 frames only
+    tight_cache = tight_ds.reader._lerobot_safety_frame_cache
+    assert 0 < len(tight_cache.frames) <= 5 and tight_cache.used == len(tight_cache.frames) * frame_bytes
     _, plain, plain_decodes, _ = windows("0")
     assert plain_decodes == 2 * 4 * n + 2 * n and decodes < tight_decodes < plain_decodes
     for a, b, c in zip(cached, tight, plain, strict=True):
