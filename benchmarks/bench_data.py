@@ -27,19 +27,14 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bench_recording import _digest  # the data tables' hash (benchmarks/ is this script's folder)
+
 RECORD = """
-import hashlib, json, sys, time
-import pyarrow.parquet as pq
+import json, sys, time
 from lerobot_safety.data.recording import record_dataset
-root = sys.argv[1]
 t = time.perf_counter()
-record_dataset(episodes=int(sys.argv[2]), root=root, seed=0, image_size=32, progress=False)
-wall = time.perf_counter() - t
-from pathlib import Path
-h = hashlib.sha256()
-for path in sorted((Path(root) / "data").rglob("*.parquet")):
-    h.update(repr(pq.read_table(path).to_pydict()).encode())
-print(json.dumps({"wall": wall, "digest": h.hexdigest()[:16]}))
+record_dataset(episodes=int(sys.argv[2]), root=sys.argv[1], seed=0, image_size=32, progress=False)
+print(json.dumps({"wall": time.perf_counter() - t}))
 """
 
 WINDOWS = """
@@ -76,14 +71,20 @@ def _run(code: str, args: list[str], env: dict[str, str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _compare(name: str, code: str, settings: dict[str, dict[str, str]], args_for, reps: int) -> dict:
+def _compare(name: str, code: str, settings: dict[str, dict[str, str]], args_for, reps: int,
+             digest=None) -> dict:
+    """``digest(args)``: the frames a run wrote, for children that print none themselves."""
     runs: dict[str, list[dict]] = {s: [] for s in settings}
     for rep in range(reps):
         for setting, extra in settings.items():
             env = {k: v for k, v in os.environ.items() if k not in SWITCHES}  # each setting says its own
             env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1",
                        **extra)
-            runs[setting].append(_run(code, args_for(setting, rep), env))
+            args = args_for(setting, rep)
+            run = _run(code, args, env)
+            if digest is not None:
+                run["digest"] = digest(args)
+            runs[setting].append(run)
     base, ours = settings
     median = {s: statistics.median(r["wall"] for r in rs) for s, rs in runs.items()}
     digests = {r["digest"] for rs in runs.values() for r in rs}
@@ -106,7 +107,8 @@ def main() -> None:
         _compare("recording", RECORD,
                  {"lerobot_embedding": {"LEROBOT_SAFETY_EPISODE_EMBEDDING": "0"},
                   "one_pass_embedding": {"LEROBOT_SAFETY_EPISODE_EMBEDDING": "1"}},
-                 lambda s, rep: [str(tmp / f"rec_{s}_{rep}"), str(args.episodes)], args.reps)
+                 lambda s, rep: [str(tmp / f"rec_{s}_{rep}"), str(args.episodes)], args.reps,
+                 digest=lambda run_args: _digest(Path(run_args[0])))
         data = tmp / "windows"
         _run(RECORD, [str(data), "400"], dict(os.environ, OMP_NUM_THREADS="1"))
         _compare("windows", WINDOWS,

@@ -30,12 +30,10 @@ import torch
 
 from lerobot_safety.data import lerobot_patches
 
-_CACHE_ATTR = "_lerobot_safety_frame_cache"
 ENV_SWITCH = "LEROBOT_SAFETY_GROUPED_QUERIES"
-
-
-DEFAULT_FRAME_CACHE_MB = 1024
 CACHE_SWITCH = "LEROBOT_SAFETY_FRAME_CACHE_MB"
+DEFAULT_FRAME_CACHE_MB = 1024
+_CACHE_ATTR = "_lerobot_safety_frame_cache"
 
 
 class _FrameCache:
