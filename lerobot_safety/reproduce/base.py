@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
-from lerobot_safety.reproduce.stages import Pipeline, Rebuild, Stage
+from lerobot_safety.reproduce.stages import MANIFEST, Pipeline, Rebuild, Stage
 
 __all__ = ["VARIANTS", "VARIANT_NAMES", "PipelineStudy", "ReportSection", "Study", "StudySpec", "WorldModelStudy",
            "default_jobs", "read_json", "rebuild_study", "share_threads"]
@@ -236,6 +236,7 @@ class WorldModelStudy(PipelineStudy):
     """
 
     configs: ClassVar[Path]
+    in_process = ("diagnostics",)  # gathers the diagnostics stages' folders: seconds
     evaluation_split: ClassVar[str]  # the split of ``dataset/splits.json`` the diagnostics score
     strips: ClassVar[int] = 3  # strips of real vs imagined frames per world model
     closed_loop_rate: ClassVar[str]  # the env's episode rate the closed-loop stage's summary names
@@ -308,42 +309,93 @@ class WorldModelStudy(PipelineStudy):
         return {k: list(f["names"]) for k, f in info["features"].items()
                 if k in ("observation.state", "action") and isinstance(f.get("names"), list)}
 
+    # The diagnostics run as stages of their own, so that they overlap each other and the trainings: the probe of
+    # the raw signals (it needs only the probe's data), one probe per world model, the two open-loop comparisons,
+    # then ``diagnostics``, which gathers their folders and ``diagnostics.json``. Stage -> (folder in
+    # ``diagnostics/``, its JSON file, where that JSON goes in ``diagnostics.json``).
+    DIAGNOSTICS_PARTS: ClassVar[dict[str, tuple[str, str, tuple[str, ...]]]] = {
+        "diagnostics_raw": ("observability_raw", "observability.json", ("observability_raw",)),
+        **{f"diagnostics_{v}": (f"observability_{v}", "observability.json", ("observability", v)) for v in VARIANTS},
+        "diagnostics_rollout": ("rollout", "rollout.json", ("rollout",)),
+        "diagnostics_rollout_rgb_mm": ("rollout_rgb_mm", "rollout.json", ("rollout_rgb_mm",)),
+    }
+    # the open-loop comparisons: MM against RGB (with their disagreements), RGB-MM alone
+    ROLLOUT_MODELS: ClassVar[dict[str, tuple[str, ...]]] = {"diagnostics_rollout": ("mm", "rgb"),
+                                                            "diagnostics_rollout_rgb_mm": ("rgb_mm",)}
+
+    def probe_stage(self) -> str:
+        """The stage whose dataset the observability probe reads (:meth:`probe_data`)."""
+        return "dataset"
+
+    def probe_data(self) -> tuple[Path, dict[str, Any]]:
+        """The observability probe's dataset and how it picks episodes (keywords of ``diagnose_observability``):
+        by default the ``evaluation_split`` trajectories of the world models' own dataset."""
+        return self.path("dataset", "dataset"), {"splits_file": str(self.path("dataset", "splits.json")),
+                                                 "split": self.evaluation_split}
+
+    def _world_model(self, variant: str):
+        from lerobot_safety.diagnostics.pipeline import load_world_model
+
+        return load_world_model(self.path(f"wm_{variant}", "model"), self.device, name=VARIANT_NAMES[variant])
+
+    def stage_probe(self, variant: str | None):
+        """Observability of the raw signals (``variant`` None) or of one world model's encoder, on every
+        ``probe_frame_stride``-th frame (profile field, default 1) of the probe's trajectories."""
+        def run(tmp: Path) -> tuple[str, dict]:
+            from lerobot_safety.diagnostics.pipeline import diagnose_observability
+
+            p = self.profile
+            dataset, episodes = self.probe_data()
+            wm = None if variant is None else self._world_model(variant)
+            result = diagnose_observability(dataset, tmp, wm, **episodes, device=self.device, progress=self.progress,
+                                            seeds=tuple(range(p.probe_seeds)),
+                                            frame_stride=getattr(p, "probe_frame_stride", 1))
+            rows = ", ".join(f"{r['modality']} {r['mi_normalized_median']:.3f}" for r in result["rows"])
+            return f"observability ({'raw signals' if wm is None else VARIANT_NAMES[variant]}): I/H(Y) {rows}", {}
+
+        return run
+
+    def stage_rollout(self, stage: str):
+        """Latent-state and 16-step open-loop tables of :attr:`ROLLOUT_MODELS` ``[stage]`` on the
+        ``evaluation_split`` trajectories; every call scores the same windows (same seed), so the strips show
+        the same sequences for every model."""
+        def run(tmp: Path) -> tuple[str, dict]:
+            from lerobot_safety.diagnostics.pipeline import diagnose_rollout
+
+            models = [self._world_model(v) for v in self.ROLLOUT_MODELS[stage]]
+            diagnose_rollout(self.path("dataset", "dataset"), models, tmp, history=3, horizon=16, latent_history=5,
+                             max_windows=self.profile.rollout_max_windows, n_strips=self.strips, seed=self.seed,
+                             splits_file=str(self.path("dataset", "splits.json")), split=self.evaluation_split,
+                             device=self.device, progress=self.progress)
+            return f"open-loop tables: {', '.join(VARIANT_NAMES[v] for v in self.ROLLOUT_MODELS[stage])}", {}
+
+        return run
+
     def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
-        """Observability of the raw signals and of each encoder, latent-state and 16-step open-loop tables (MM vs
-        RGB with their disagreements; RGB-MM), on the ``evaluation_split`` trajectories only."""
+        """Gather the diagnostics stages' folders into one (the report's ``diagnostics/...``) and their JSON into
+        ``diagnostics.json``."""
         import json
 
-        from lerobot_safety.diagnostics.pipeline import (
-            diagnose_observability,
-            diagnose_rollout,
-            load_world_model,
-        )
-
-        p = self.profile
-        dataset = self.path("dataset", "dataset")
-        common = {"splits_file": str(self.path("dataset", "splits.json")), "split": self.evaluation_split,
-                  "device": self.device, "progress": self.progress}
-        # the probe: on diagnostics-only episodes when the run recorded them (``splits.json``'s "diagnostics"),
-        # else on the evaluation split; every ``probe_frame_stride``-th frame (profile field, default 1)
-        probe_dataset, probe = dataset, dict(common)
-        diag = read_json(self.path("dataset", "splits.json")).get("diagnostics")
-        if diag is not None:
-            probe_dataset = self.path("dataset", diag["dataset"])
-            probe = {"episodes": diag["episodes"], "device": self.device, "progress": self.progress}
-        probe.update(seeds=tuple(range(p.probe_seeds)), frame_stride=getattr(p, "probe_frame_stride", 1))
-        raw = diagnose_observability(probe_dataset, tmp / "observability_raw", None, **probe)
-        wms = {v: load_world_model(self.path(f"wm_{v}", "model"), self.device, name=VARIANT_NAMES[v]) for v in VARIANTS}
-        encoders = {v: diagnose_observability(probe_dataset, tmp / f"observability_{v}", wms[v], **probe)
-                    for v in VARIANTS}
-        # the same windows (same seed) in both calls, so the strips show the same sequences for every model
-        rollout = {"rollout": [wms["mm"], wms["rgb"]], "rollout_rgb_mm": [wms["rgb_mm"]]}
-        rollout = {name: diagnose_rollout(dataset, models, tmp / name, history=3, horizon=16, latent_history=5,
-                                          max_windows=p.rollout_max_windows, n_strips=self.strips, seed=self.seed,
-                                          **common)
-                   for name, models in rollout.items()}
-        data = {"observability_raw": raw, "observability": encoders, **rollout}
+        data: dict[str, Any] = {}
+        for stage, (folder, name, where) in self.DIAGNOSTICS_PARTS.items():
+            shutil.copytree(self.path(stage), tmp / folder, ignore=shutil.ignore_patterns(MANIFEST))
+            slot = data
+            for key in where[:-1]:
+                slot = slot.setdefault(key, {})
+            slot[where[-1]] = read_json(tmp / folder / name)
         (tmp / "diagnostics.json").write_text(json.dumps(data, indent=2, default=str))
         return "observability (raw + 3 encoders), open-loop and disagreement tables written", {}
+
+    def diagnostics_stages(self) -> list[Stage]:
+        """The diagnostics stages (see :attr:`DIAGNOSTICS_PARTS`) and the one that gathers them."""
+        params = self._diagnostics_params
+        probe_on = self.probe_stage()
+        graph = [Stage("diagnostics_raw", self.stage_probe(None), params(part="raw"), (probe_on,))]
+        graph += [Stage(f"diagnostics_{v}", self.stage_probe(v), params(part=v), (probe_on, f"wm_{v}"))
+                  for v in VARIANTS]
+        graph += [Stage(name, self.stage_rollout(name), params(part=name), ("dataset", *(f"wm_{v}" for v in models)))
+                  for name, models in self.ROLLOUT_MODELS.items()]
+        return [*graph, Stage("diagnostics", self.stage_diagnostics, params(), tuple(self.DIAGNOSTICS_PARTS))]
 
     def closed_loop_env(self) -> Any:
         """The LeRobot ``EnvConfig`` of the closed-loop trials."""

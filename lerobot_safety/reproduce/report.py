@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_safety.reproduce.base import StudySpec
+from lerobot_safety.reproduce.stages import MANIFEST
 
 _IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
 
@@ -24,13 +25,14 @@ def _demote_headings(markdown: str) -> str:
 
 
 def _collect_json(study: Path, result_files: Mapping[str, str]) -> dict[str, Any]:
-    """Every number of the study: the stages' result JSONs (the dataset's summary from its manifest)."""
+    """Every number of the study: the stages' result JSONs (from a stage's manifest, e.g. a dataset's summary,
+    its ``data``); a file that a run did not write (e.g. a stage its profile leaves out) is skipped."""
     numbers: dict[str, Any] = {}
     for name, rel in result_files.items():
         path = study / rel
         if path.is_file():
             data = json.loads(path.read_text())
-            numbers[name] = data["data"] if name == "dataset" else data
+            numbers[name] = data["data"] if Path(rel).name == MANIFEST else data
     return numbers
 
 

@@ -198,10 +198,12 @@ def test_a_diagnostics_setting_changes_only_the_diagnostics_stage(tmp_path, fiel
         return {s.name: s.params for s in study.stages()}
 
     before, after = params(), params(**{field: value})
-    assert set(before) == set(after) and "diagnostics" in before and len(before) > 5
+    diagnostics = {"diagnostics", "diagnostics_raw", "diagnostics_rgb", "diagnostics_mm", "diagnostics_rgb_mm",
+                   "diagnostics_rollout", "diagnostics_rollout_rgb_mm"}
+    assert set(before) == set(after) and diagnostics <= set(before) and len(before) > 5
     changed = {name for name in before if before[name] != after[name]}
-    assert changed == {"diagnostics"}
-    assert after["diagnostics"]["diagnostics"][field] == value
+    assert changed == diagnostics
+    assert all(after[name]["diagnostics"][field] == value for name in diagnostics)
     # a setting every stage reads still changes every stage
     widened = params(episodes=61)
     assert {name for name in before if before[name] != widened[name]} == set(before)
@@ -227,7 +229,8 @@ def test_report_has_every_table_and_consistent_numbers(study):
     for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report):
         assert (out / link).is_file(), f"broken image link {link}"
     numbers = json.loads((out / "report.json").read_text())
-    assert set(numbers["results"]) == {"dataset", "diagnostics", "closed_loop", "mps"}
+    assert set(numbers["results"]) == {"dataset", "probe_dataset", "diagnostics", "closed_loop", "mps"}
+    assert numbers["results"]["probe_dataset"]["summary"]["episodes"] == 30  # the tiny profile's
     assert numbers["total_wall_time_s"] == pytest.approx(sum(numbers["wall_time_s"].values()))
     assert 0 < numbers["elapsed_wall_time_s"] <= numbers["total_wall_time_s"] + 5  # stages overlap
     assert "**elapsed**" in report
@@ -254,7 +257,8 @@ def test_rerun_skips_finished_stages(study):
                           check=False, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     skipped = re.findall(r"\[(\w+)\] up to date", proc.stdout)
-    assert set(skipped) >= {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm", "nominal",
+    assert set(skipped) >= {"dataset", "probe_dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm",
+                            "hj_rgb_mm", "nominal", "diagnostics_raw", "diagnostics_mm", "diagnostics_rollout",
                             "diagnostics", "closed_loop", "mps"}
     after = json.loads((out / "report.json").read_text())
     assert after["results"] == json.loads(before)["results"]

@@ -172,7 +172,9 @@ def test_a_built_in_study_sends_its_computing_stages_to_workers_and_an_unregistr
     graph = study.graph()
     local = {s.name for s in graph if s.local}
     sent = {s.name for s in graph if s.rebuild is not None}
-    assert sent == local - {"report"} and {"dataset", "diagnostics", "closed_loop", "mps"} <= sent
+    # the diagnostics' parts compute in workers; gathering them takes seconds, here
+    assert sent == local - {"report", "diagnostics"}
+    assert {"dataset", "probe_dataset", "diagnostics_raw", "diagnostics_mm", "closed_loop", "mps"} <= sent
     modules = {s.rebuild.kwargs["module"] for s in graph if s.rebuild is not None}
     assert modules == {"lerobot_safety.reproduce.studies.thermal_unicycle"}
     assert get_study(importlib.import_module(modules.pop()).STUDY_SPEC.name).build is ThermalUnicycleStudy

@@ -32,7 +32,8 @@ STUDY_SPEC = register_study(StudySpec(
     profiles=tuple(PROFILES),
     build=ThermalUnicycleStudy,
     sections=SECTIONS,
-    result_files={"dataset": "dataset/manifest.json", "diagnostics": "diagnostics/diagnostics.json",
+    result_files={"dataset": "dataset/manifest.json", "probe_dataset": "probe_dataset/manifest.json",
+                  "diagnostics": "diagnostics/diagnostics.json",
                   "closed_loop": "closed_loop/closed_loop.json", "mps": "mps/mps.json"},
 ))
 

@@ -3,16 +3,18 @@
 Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stages`):
 
 1. ``dataset``: paper-style data (uniform initial states, uniformly random controls), plus the
-   trajectory split (world-model training vs held-out episodes) saved with the run, and (profile field
-   ``diagnostics_episodes``) a separate diagnostics-only dataset recorded with its own seed, named in the
-   splits file and never trained on;
+   trajectory split (world-model training vs held-out episodes) saved with the run; ``probe_dataset``
+   (profile field ``diagnostics_episodes`` > 0): a separate dataset for the observability probe only,
+   recorded with its own seed and never trained on;
 2. ``wm_rgb`` / ``wm_mm`` / ``wm_rgb_mm``: the three RSSM world models, trained by the stock
    ``lerobot-train`` with the held-out episodes excluded from their loss;
 3. ``hj_rgb`` / ``hj_mm`` / ``hj_rgb_mm``: the latent HJ filters, trained by ``lerobot-train`` in each
    frozen world model's imagination;
 4. ``diagnostics``: observation-signal table (raw RGB / IR / RGB+IR) and encoder observability per world
-   model on the diagnostics-only trajectories (every ``probe_frame_stride``-th frame; without them on the
-   held-out split), latent-state and 16-step open-loop tables (MM vs RGB) on the held-out trajectories;
+   model on the probe's trajectories (every ``probe_frame_stride``-th frame; without a ``probe_dataset`` on
+   the held-out split), latent-state and 16-step open-loop tables (MM vs RGB) on the held-out trajectories;
+   each part a stage of its own (``diagnostics_raw``, ``diagnostics_<variant>``, ``diagnostics_rollout*``),
+   gathered by ``diagnostics``;
 5. ``closed_loop``: each filter (least-restrictive, around the "stay" nominal) from the standard start,
    all on the same seeds: escape / violation / intervention rates with Wilson intervals;
 6. ``mps``: demonstrations of the "park on the hot plate" nominal, a diffusion policy trained on them by
@@ -144,20 +146,37 @@ class ThermalUnicycleStudy(WorldModelStudy):
                               progress=self.progress)
         splits = split_episodes(range(p.episodes), {"train": 1 - p.heldout_fraction, "heldout": p.heldout_fraction},
                                 seed=self.seed)
-        extra: dict[str, Any] = {}
-        if p.diagnostics_episodes > 0:  # a separate dataset: the world models' training data stays as it was
-            seed = self.seed + DIAGNOSTICS_SEED_OFFSET
-            record_dataset(episodes=p.diagnostics_episodes, root=tmp / "diagnostics_dataset", seed=seed,
-                           image_size=p.image_size, progress=self.progress)
-            extra["diagnostics"] = {"dataset": "diagnostics_dataset", "seed": seed,
-                                    "episodes": list(range(p.diagnostics_episodes))}
-        save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset", **extra)
+        save_splits(splits, tmp / "splits.json", seed=self.seed, dataset="dataset")
         s = summarize_dataset(root)
         summary = (f"{s['episodes']} episodes, {s['frames']} frames, {100 * s['unsafe_frame_fraction']:.1f}% unsafe; "
                    f"{len(splits['train'])} train / {len(splits['heldout'])} held-out episodes")
-        if extra:
-            summary += f"; {p.diagnostics_episodes} diagnostics-only episodes (seed {extra['diagnostics']['seed']})"
         return summary, {"summary": s}
+
+    def stage_probe_dataset(self, tmp: Path) -> tuple[str, dict]:
+        """The observability probe's own episodes (its interval narrows like 1/sqrt(trajectories)): recorded with
+        their own seed, so the world models' training data stays as it is; ``splits.json`` names them."""
+        from lerobot_safety.data.recording import record_dataset, summarize_dataset
+        from lerobot_safety.data.splits import save_splits
+
+        p = self.profile
+        seed = self.seed + DIAGNOSTICS_SEED_OFFSET
+        root = record_dataset(episodes=p.diagnostics_episodes, root=tmp / "dataset", seed=seed,
+                              image_size=p.image_size, progress=self.progress)
+        save_splits({"probe": list(range(p.diagnostics_episodes))}, tmp / "splits.json", seed=seed, dataset="dataset")
+        s = summarize_dataset(root)
+        return (f"{s['episodes']} diagnostics-only episodes (seed {seed}), {s['frames']} frames, "
+                f"{100 * s['unsafe_frame_fraction']:.1f}% unsafe"), {"summary": s}
+
+    def probe_stage(self) -> str:
+        return "probe_dataset" if self.profile.diagnostics_episodes > 0 else "dataset"
+
+    def probe_data(self) -> tuple[Path, dict[str, Any]]:
+        if self.probe_stage() == "dataset":
+            return super().probe_data()
+        from lerobot_safety.data.splits import load_splits
+
+        return self.path("probe_dataset", "dataset"), {"episodes": load_splits(self.path("probe_dataset",
+                                                                                        "splits.json"))["probe"]}
 
     def stage_nominal(self, tmp: Path) -> tuple[str, dict]:
         """The nominal diffusion policy: goal-directed demonstrations that park on the hot plate."""
@@ -215,9 +234,11 @@ class ThermalUnicycleStudy(WorldModelStudy):
         wms = tuple(f"wm_{v}" for v in VARIANTS)
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
         wm_hj = self.world_model_stages()
-        graph = [Stage("dataset", self.stage_dataset, self._params()), *wm_hj[:3],
-                 Stage("nominal", self.stage_nominal, self._params(), local=False), *wm_hj[3:]]
-        graph += [Stage("diagnostics", self.stage_diagnostics, self._diagnostics_params(), ("dataset", *wms)),
+        graph = [Stage("dataset", self.stage_dataset, self._params())]
+        if self.probe_stage() == "probe_dataset":
+            graph.append(Stage("probe_dataset", self.stage_probe_dataset, self._params()))
+        graph += [*wm_hj[:3], Stage("nominal", self.stage_nominal, self._params(), local=False), *wm_hj[3:]]
+        graph += [*self.diagnostics_stages(),
                   Stage("closed_loop", self.stage_closed_loop, self._params(), (*wms, *hjs)),
                   Stage("mps", self.stage_mps, self._params(), ("nominal", "wm_mm", "hj_mm"))]
         return graph

@@ -11,7 +11,9 @@ Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stage
    world model's imagination;
 4. ``diagnostics``: on the evaluation trajectories only: observability of the raw signals (RGB, IR, RGB+IR)
    and of each encoder, latent-state and 16-step open-loop tables (MM vs RGB, with the table restricted to
-   their disagreements; RGB-MM), strips of real vs imagined frames with true and predicted labels;
+   their disagreements; RGB-MM), strips of real vs imagined frames with true and predicted labels. Each
+   part is a stage of its own (``diagnostics_raw``, ``diagnostics_<variant>``, ``diagnostics_rollout``,
+   ``diagnostics_rollout_rgb_mm``), so they overlap each other and the trainings; ``diagnostics`` gathers them;
 5. ``closed_loop``: the least-restrictive filter of each world model around the "hold the pan on the plate"
    nominal (``wax_demonstrator``, mode ``hold``), the same seeds for all: lift / violation rates with Wilson
    intervals and the IR wax intensity at the first intervention; a trial stops after a safe lift or when the
@@ -163,7 +165,7 @@ class WaxMeltingStudy(WorldModelStudy):
     profiles = PROFILES
     configs = CONFIGS
     registered_by = __package__  # its __init__ registers the study
-    in_process = ("must_hold",)  # reads the diagnostics' and closed loop's JSON: seconds
+    in_process = (*WorldModelStudy.in_process, "must_hold")  # reads the diagnostics' and closed loop's JSON: seconds
     evaluation_split = "evaluation"
     strips = 1  # one sequence per model (the same one for all: a window whose labels change)
     closed_loop_rate = "lift"
@@ -222,7 +224,7 @@ class WaxMeltingStudy(WorldModelStudy):
         wms = tuple(f"wm_{v}" for v in VARIANTS)
         hjs = tuple(f"hj_{v}" for v in VARIANTS)
         return [Stage("dataset", self.stage_dataset, self._params()), *self.world_model_stages(),
-                Stage("diagnostics", self.stage_diagnostics, self._diagnostics_params(), ("dataset", *wms)),
+                *self.diagnostics_stages(),
                 Stage("closed_loop", self.stage_closed_loop,
                       self._params(stop_on=self.stop_on, stop_below=self.stop_below), (*wms, *hjs)),
                 Stage("must_hold", self.stage_must_hold, self._params(), ("diagnostics", "closed_loop"))]
