@@ -187,6 +187,10 @@ class PipelineStudy:
                           desc=desc, progress=self.progress,
                           policy={**(policy or {}), **policy_for_image_size(config, self.profile.image_size)})
 
+    def runs_here(self, stage: str) -> bool:
+        """Whether the local stage ``stage`` computes in this process even with workers (:attr:`in_process`)."""
+        return stage in self.in_process
+
     def stages(self) -> list[Stage]:
         """The study's stages (without the report), as a graph."""
         raise NotImplementedError
@@ -207,7 +211,7 @@ class PipelineStudy:
                               {"module": self.registered_by, "study": self.study, "out": str(self.out),
                                "profile": self.profile.name, "seed": self.seed, "device": self.device,
                                "jobs": self.jobs, "progress": self.progress})
-            stages = [replace(s, rebuild=rebuild) if s.local and s.name not in self.in_process else s for s in stages]
+            stages = [replace(s, rebuild=rebuild) if s.local and not self.runs_here(s.name) else s for s in stages]
         return [*stages, Stage("report", self.stage_report, self._params(time=time.time()),
                                inputs=tuple(s.name for s in stages))]
 
@@ -236,7 +240,10 @@ class WorldModelStudy(PipelineStudy):
     """
 
     configs: ClassVar[Path]
-    in_process = ("diagnostics",)  # gathers the diagnostics stages' folders: seconds
+    # True: each part of the diagnostics (DIAGNOSTICS_PARTS) is a stage of its own, so the parts overlap the
+    # trainings and each other, and ``diagnostics`` only gathers them. Worth it where the parts take minutes; a
+    # stage's worker process takes seconds to start, so where they take seconds one stage computes them all.
+    diagnostics_in_stages: ClassVar[bool] = False
     evaluation_split: ClassVar[str]  # the split of ``dataset/splits.json`` the diagnostics score
     strips: ClassVar[int] = 3  # strips of real vs imagined frames per world model
     closed_loop_rate: ClassVar[str]  # the env's episode rate the closed-loop stage's summary names
@@ -309,10 +316,9 @@ class WorldModelStudy(PipelineStudy):
         return {k: list(f["names"]) for k, f in info["features"].items()
                 if k in ("observation.state", "action") and isinstance(f.get("names"), list)}
 
-    # The diagnostics run as stages of their own, so that they overlap each other and the trainings: the probe of
-    # the raw signals (it needs only the probe's data), one probe per world model, the two open-loop comparisons,
-    # then ``diagnostics``, which gathers their folders and ``diagnostics.json``. Stage -> (folder in
-    # ``diagnostics/``, its JSON file, where that JSON goes in ``diagnostics.json``).
+    # The parts of the diagnostics: the probe of the raw signals (it needs only the probe's data), one probe per
+    # world model, the two open-loop comparisons. Part -> (its folder in ``diagnostics/``, its JSON file, where
+    # that JSON goes in ``diagnostics.json``); with :attr:`diagnostics_in_stages` the part is also a stage name.
     DIAGNOSTICS_PARTS: ClassVar[dict[str, tuple[str, str, tuple[str, ...]]]] = {
         "diagnostics_raw": ("observability_raw", "observability.json", ("observability_raw",)),
         **{f"diagnostics_{v}": (f"observability_{v}", "observability.json", ("observability", v)) for v in VARIANTS},
@@ -322,6 +328,10 @@ class WorldModelStudy(PipelineStudy):
     # the open-loop comparisons: MM against RGB (with their disagreements), RGB-MM alone
     ROLLOUT_MODELS: ClassVar[dict[str, tuple[str, ...]]] = {"diagnostics_rollout": ("mm", "rgb"),
                                                             "diagnostics_rollout_rgb_mm": ("rgb_mm",)}
+
+    def runs_here(self, stage: str) -> bool:
+        # gathering the diagnostics stages' folders takes seconds
+        return super().runs_here(stage) or (stage == "diagnostics" and self.diagnostics_in_stages)
 
     def probe_stage(self) -> str:
         """The stage whose dataset the observability probe reads (:meth:`probe_data`)."""
@@ -371,14 +381,21 @@ class WorldModelStudy(PipelineStudy):
 
         return run
 
-    def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
-        """Gather the diagnostics stages' folders into one (the report's ``diagnostics/...``) and their JSON into
-        ``diagnostics.json``."""
+    def diagnostics_parts(self) -> dict[str, tuple[Callable[[Path], tuple[str, dict]], tuple[str, ...]]]:
+        """Part (see :attr:`DIAGNOSTICS_PARTS`) -> (the function that writes it into a folder, the stages it reads)."""
+        probe_on = self.probe_stage()
+        parts = {"diagnostics_raw": (self.stage_probe(None), (probe_on,))}
+        parts |= {f"diagnostics_{v}": (self.stage_probe(v), (probe_on, f"wm_{v}")) for v in VARIANTS}
+        parts |= {name: (self.stage_rollout(name), ("dataset", *(f"wm_{v}" for v in models)))
+                  for name, models in self.ROLLOUT_MODELS.items()}
+        return parts
+
+    def _write_diagnostics_json(self, tmp: Path) -> tuple[str, dict]:
+        """``diagnostics.json`` from the parts' JSON files in their folders under ``tmp``."""
         import json
 
         data: dict[str, Any] = {}
-        for stage, (folder, name, where) in self.DIAGNOSTICS_PARTS.items():
-            shutil.copytree(self.path(stage), tmp / folder, ignore=shutil.ignore_patterns(MANIFEST))
+        for folder, name, where in self.DIAGNOSTICS_PARTS.values():
             slot = data
             for key in where[:-1]:
                 slot = slot.setdefault(key, {})
@@ -386,16 +403,27 @@ class WorldModelStudy(PipelineStudy):
         (tmp / "diagnostics.json").write_text(json.dumps(data, indent=2, default=str))
         return "observability (raw + 3 encoders), open-loop and disagreement tables written", {}
 
+    def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
+        """Every part of the diagnostics, one after the other, each into its folder, and ``diagnostics.json``
+        (with :attr:`diagnostics_in_stages`: the parts' stage folders gathered instead)."""
+        for part, (fn, _) in self.diagnostics_parts().items():
+            folder = tmp / self.DIAGNOSTICS_PARTS[part][0]
+            if self.diagnostics_in_stages:
+                shutil.copytree(self.path(part), folder, ignore=shutil.ignore_patterns(MANIFEST))
+            else:
+                folder.mkdir()
+                fn(folder)
+        return self._write_diagnostics_json(tmp)
+
     def diagnostics_stages(self) -> list[Stage]:
-        """The diagnostics stages (see :attr:`DIAGNOSTICS_PARTS`) and the one that gathers them."""
+        """The ``diagnostics`` stage, after the stages of its parts when :attr:`diagnostics_in_stages`."""
         params = self._diagnostics_params
-        probe_on = self.probe_stage()
-        graph = [Stage("diagnostics_raw", self.stage_probe(None), params(part="raw"), (probe_on,))]
-        graph += [Stage(f"diagnostics_{v}", self.stage_probe(v), params(part=v), (probe_on, f"wm_{v}"))
-                  for v in VARIANTS]
-        graph += [Stage(name, self.stage_rollout(name), params(part=name), ("dataset", *(f"wm_{v}" for v in models)))
-                  for name, models in self.ROLLOUT_MODELS.items()]
-        return [*graph, Stage("diagnostics", self.stage_diagnostics, params(), tuple(self.DIAGNOSTICS_PARTS))]
+        parts = self.diagnostics_parts()
+        if not self.diagnostics_in_stages:
+            inputs = tuple(dict.fromkeys(i for _, reads in parts.values() for i in reads))
+            return [Stage("diagnostics", self.stage_diagnostics, params(), inputs)]
+        return [*(Stage(name, fn, params(part=name), reads) for name, (fn, reads) in parts.items()),
+                Stage("diagnostics", self.stage_diagnostics, params(), tuple(parts))]
 
     def closed_loop_env(self) -> Any:
         """The LeRobot ``EnvConfig`` of the closed-loop trials."""

@@ -12,9 +12,8 @@ from lerobot_safety.evaluation.report import value_stats
 from lerobot_safety.evaluation.rollout import EpisodeRecord
 from lerobot_safety.reproduce.studies.wax_melting.study import must_hold_checks, must_hold_markdown
 
-STAGES = {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm", "diagnostics_raw",
-          "diagnostics_rgb", "diagnostics_mm", "diagnostics_rgb_mm", "diagnostics_rollout", "diagnostics_rollout_rgb_mm",
-          "diagnostics", "closed_loop", "must_hold"}
+STAGES = {"dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm", "hj_rgb_mm", "diagnostics", "closed_loop",
+          "must_hold"}
 
 
 # ---------------------------------------------------------------------------- unit tests

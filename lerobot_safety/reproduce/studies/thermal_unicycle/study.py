@@ -112,6 +112,7 @@ class ThermalUnicycleStudy(WorldModelStudy):
     configs = CONFIGS
     registered_by = __package__  # its __init__ registers the study
     evaluation_split = "heldout"
+    diagnostics_in_stages = True  # its probes take minutes each (750 trajectories)
     closed_loop_rate = "escape"
 
     def closed_loop_env(self):

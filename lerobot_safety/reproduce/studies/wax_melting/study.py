@@ -11,9 +11,7 @@ Stages (each resumable and checksummed, see :mod:`lerobot_safety.reproduce.stage
    world model's imagination;
 4. ``diagnostics``: on the evaluation trajectories only: observability of the raw signals (RGB, IR, RGB+IR)
    and of each encoder, latent-state and 16-step open-loop tables (MM vs RGB, with the table restricted to
-   their disagreements; RGB-MM), strips of real vs imagined frames with true and predicted labels. Each
-   part is a stage of its own (``diagnostics_raw``, ``diagnostics_<variant>``, ``diagnostics_rollout``,
-   ``diagnostics_rollout_rgb_mm``), so they overlap each other and the trainings; ``diagnostics`` gathers them;
+   their disagreements; RGB-MM), strips of real vs imagined frames with true and predicted labels;
 5. ``closed_loop``: the least-restrictive filter of each world model around the "hold the pan on the plate"
    nominal (``wax_demonstrator``, mode ``hold``), the same seeds for all: lift / violation rates with Wilson
    intervals and the IR wax intensity at the first intervention; a trial stops after a safe lift or when the
@@ -165,7 +163,7 @@ class WaxMeltingStudy(WorldModelStudy):
     profiles = PROFILES
     configs = CONFIGS
     registered_by = __package__  # its __init__ registers the study
-    in_process = (*WorldModelStudy.in_process, "must_hold")  # reads the diagnostics' and closed loop's JSON: seconds
+    in_process = ("must_hold",)  # reads the diagnostics' and closed loop's JSON: seconds
     evaluation_split = "evaluation"
     strips = 1  # one sequence per model (the same one for all: a window whose labels change)
     closed_loop_rate = "lift"
