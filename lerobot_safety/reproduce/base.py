@@ -212,8 +212,16 @@ class PipelineStudy:
                                "profile": self.profile.name, "seed": self.seed, "device": self.device,
                                "jobs": self.jobs, "progress": self.progress})
             stages = [replace(s, rebuild=rebuild) if s.local and not self.runs_here(s.name) else s for s in stages]
+        costs = self.stage_costs()
+        stages = [replace(s, cost=costs.get(s.name, s.cost)) for s in stages]
         return [*stages, Stage("report", self.stage_report, self._params(time=time.time()),
                                inputs=tuple(s.name for s in stages))]
+
+    def stage_costs(self) -> dict[str, float]:
+        """Expected wall time per stage (seconds), the scheduler's hint (:attr:`Stage.cost`): the study's shipped
+        ``configs/stage_costs_<profile>.json``, measured by a run of that profile; {} where there is none."""
+        path = self.configs / f"stage_costs_{self.profile.name}.json"
+        return {k: float(v) for k, v in read_json(path).items()} if path.is_file() else {}
 
     def finish(self) -> Path:
         """Copy the report stage's files to the study folder; returns ``report.md``."""

@@ -76,6 +76,9 @@ class Stage:
     inputs: tuple[str, ...] = ()
     local: bool = True  # computes itself (False: mostly waits on a subprocess)
     rebuild: Rebuild | None = None  # set: a local stage may compute in a worker process of its own
+    # Expected wall time in seconds: only a scheduling hint (the longest remaining path of costs starts first,
+    # see run_graph); results never depend on it. None: unknown (counts as 0).
+    cost: float | None = None
 
 
 class StageWorkerError(RuntimeError):
@@ -232,10 +235,16 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1, workers: b
         if unknown or len(set(names)) != len(names):
             raise ValueError(f"bad pipeline graph in {pipeline.out}: unknown inputs {sorted(unknown)} or duplicate "
                              "stage names")
-    # Ready stages start in order of how much work waits on them (their transitive dependents; ties keep the
-    # given order), so that e.g. a second study's dataset starts before the first study's last trainings.
-    dependents = {id(p): _dependent_counts([s for q, s in nodes if q is p]) for p, _ in nodes}
-    pending = sorted(nodes, key=lambda n: -dependents[id(n[0])][n[1].name])
+    # Ready stages start in order of how much work waits on them: first the longest path of stage costs from the
+    # stage to the end of its pipeline (its critical path), then the number of its transitive dependents (ties
+    # keep the given order), so that e.g. a second study's dataset starts before the first study's last
+    # trainings, and a long evaluation before short ones.
+    order = {}
+    for pipeline in {id(p): p for p, _ in nodes}.values():
+        own = [s for q, s in nodes if q is pipeline]
+        paths, counts = _critical_paths(own), _dependent_counts(own)
+        order[id(pipeline)] = {name: (paths[name], counts[name]) for name in counts}
+    pending = sorted(nodes, key=lambda n: tuple(-x for x in order[id(n[0])][n[1].name]))
     running: dict[Future, tuple[Pipeline, Stage]] = {}
     error: BaseException | None = None
     slots = max(1, jobs)
@@ -269,6 +278,24 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1, workers: b
 def _here(stage: Stage, workers: bool) -> bool:
     """Whether ``stage`` computes in this process (and so may not overlap another one that does)."""
     return stage.local and not (workers and stage.rebuild is not None)
+
+
+def _critical_paths(stages: Sequence[Stage]) -> dict[str, float]:
+    """Per stage, the largest sum of :attr:`Stage.cost` along a path from it through the stages that need it."""
+    children: dict[str, set[str]] = {s.name: set() for s in stages}
+    for s in stages:
+        for i in s.inputs:
+            if i in children:
+                children[i].add(s.name)
+    cost = {s.name: float(s.cost or 0.0) for s in stages}
+    paths: dict[str, float] = {}
+
+    def path(name: str) -> float:
+        if name not in paths:
+            paths[name] = cost[name] + max((path(c) for c in children[name]), default=0.0)
+        return paths[name]
+
+    return {name: path(name) for name in children}
 
 
 def _dependent_counts(stages: Sequence[Stage]) -> dict[str, int]:

@@ -186,6 +186,49 @@ def test_run_graph_starts_the_stage_most_work_waits_on_first(tmp_path):
     assert order == ["b/data", "b/t1", "b/t2", "a/leaf", "b/eval"]
 
 
+def test_run_graph_starts_the_longest_remaining_path_of_costs_first(tmp_path):
+    """With cost hints, the stage whose chain of costs to the end is longest starts first, whatever the number
+    of stages waiting on it: here a long nominal (10 + 5) before a dataset (2) that two short stages need
+    (2 + 3 = 5); with one job, the order of the runs is the order of the choices."""
+    from lerobot_safety.reproduce.stages import Stage, run_graph
+
+    order: list[str] = []
+
+    def stage(name, cost, inputs=()):
+        def run(tmp):
+            order.append(name)
+            return name, {}
+
+        return Stage(name, run, {}, inputs, local=False, cost=cost)
+
+    p = Pipeline(tmp_path / "p", log=lambda m: None)
+    nodes = [(p, stage("data", 2)), (p, stage("probe", 3, ("data",))), (p, stage("table", 1, ("data",))),
+             (p, stage("nominal", 10)), (p, stage("mps", 5, ("nominal",))), (p, stage("table2", 0.5, ("probe",)))]
+    run_graph(nodes, jobs=1)
+    # paths: nominal 15, mps 5, data 2 + 3 + 0.5 = 5.5, probe 3.5, table 1, table2 0.5
+    assert order == ["nominal", "data", "mps", "probe", "table", "table2"]
+    # without costs, the dependents decide as before: data (3 wait on it) first
+    order.clear()
+    q = Pipeline(tmp_path / "q", log=lambda m: None)
+    run_graph([(q, Stage(s.name, s.fn, {}, s.inputs, local=False)) for _, s in nodes], jobs=1)
+    assert order == ["data", "probe", "nominal", "table", "mps", "table2"]
+
+
+@pytest.mark.parametrize("study", ["thermal_unicycle", "wax_melting", "rice_pouring"])
+def test_every_stage_of_a_cpu_study_has_a_cost_hint(tmp_path, study):
+    """The shipped ``stage_costs_cpu.json`` names exactly the `cpu` graph's stages (a renamed or new stage
+    fails here), every cost positive; other profiles have none (the dependents decide)."""
+    from lerobot_safety.registry import get_study
+
+    build = get_study(study).build
+    graph = build(tmp_path, profile="cpu", device="cpu", progress=False, jobs=2).graph()
+    assert {s.name for s in graph if s.cost is not None} == {s.name for s in graph} - {"report"}
+    assert all(s.cost > 0 for s in graph if s.cost is not None)
+    assert set(build(tmp_path, profile="cpu", device="cpu", progress=False).stage_costs()) == {
+        s.name for s in graph} - {"report"}
+    assert all(s.cost is None for s in build(tmp_path, profile="tiny", device="cpu", progress=False).graph())
+
+
 @pytest.mark.parametrize("field, value", [("probe_frame_stride", 3), ("probe_seeds", 2), ("rollout_max_windows", 7)])
 def test_a_diagnostics_setting_changes_only_the_diagnostics_stage(tmp_path, field, value):
     """Changing a probe / rollout setting of the profile reruns the diagnostics, not the data or the trainings."""
