@@ -219,9 +219,11 @@ class PipelineStudy:
 
     def stage_costs(self) -> dict[str, float]:
         """Expected wall time per stage (seconds), the scheduler's hint (:attr:`Stage.cost`): the study's shipped
-        ``configs/stage_costs_<profile>.json``, measured by a run of that profile; {} where there is none."""
-        path = self.configs / f"stage_costs_{self.profile.name}.json"
-        return {k: float(v) for k, v in read_json(path).items()} if path.is_file() else {}
+        ``configs/stage_costs_<profile>.json``, measured by a run of that profile; {} where there is none (or the
+        study ships no ``configs`` folder)."""
+        configs = getattr(self, "configs", None)
+        path = None if configs is None else Path(configs) / f"stage_costs_{self.profile.name}.json"
+        return {k: float(v) for k, v in read_json(path).items()} if path is not None and path.is_file() else {}
 
     def finish(self) -> Path:
         """Copy the report stage's files to the study folder; returns ``report.md``."""
