@@ -36,6 +36,8 @@ for path in paths:
     assert path.resolve().is_relative_to(site), path
     contents[f"{path.parent.parent.name}/{path.stem}"] = json.loads(path.read_text())
 assert card_template("thermal_unicycle").resolve().is_relative_to(site)
+from lerobot_safety.reproduce.studies.thermal_unicycle import ThermalUnicycleStudy
+assert ThermalUnicycleStudy(work / "study", profile="cpu", device="cpu").stage_costs()  # the scheduler's hints
 root = record_dataset(episodes=2, root=work / "dataset", seed=0, image_size=16, progress=False)
 card = render_dataset_card(root, "someone/thermal-unicycle-test")
 listing = io.StringIO()

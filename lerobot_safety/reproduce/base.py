@@ -218,11 +218,11 @@ class PipelineStudy:
                                inputs=tuple(s.name for s in stages))]
 
     def stage_costs(self) -> dict[str, float]:
-        """Expected wall time per stage (seconds), the scheduler's hint (:attr:`Stage.cost`): the study's shipped
-        ``configs/stage_costs_<profile>.json``, measured by a run of that profile; {} where there is none (or the
-        study ships no ``configs`` folder)."""
+        """Expected wall time per stage (seconds), the scheduler's hint (:attr:`Stage.cost`): the study package's
+        ``stage_costs_<profile>.json`` (beside its ``configs/`` folder, which holds only ``lerobot-train``
+        configs), measured by a run of that profile; {} where there is none (or the study ships no ``configs``)."""
         configs = getattr(self, "configs", None)
-        path = None if configs is None else Path(configs) / f"stage_costs_{self.profile.name}.json"
+        path = None if configs is None else Path(configs).parent / f"stage_costs_{self.profile.name}.json"
         return {k: float(v) for k, v in read_json(path).items()} if path is not None and path.is_file() else {}
 
     def finish(self) -> Path:
