@@ -280,13 +280,19 @@ def _here(stage: Stage, workers: bool) -> bool:
     return stage.local and not (workers and stage.rebuild is not None)
 
 
-def _critical_paths(stages: Sequence[Stage]) -> dict[str, float]:
-    """Per stage, the largest sum of :attr:`Stage.cost` along a path from it through the stages that need it."""
+def _children(stages: Sequence[Stage]) -> dict[str, set[str]]:
+    """Per stage, the stages that read it directly."""
     children: dict[str, set[str]] = {s.name: set() for s in stages}
     for s in stages:
         for i in s.inputs:
             if i in children:
                 children[i].add(s.name)
+    return children
+
+
+def _critical_paths(stages: Sequence[Stage]) -> dict[str, float]:
+    """Per stage, the largest sum of :attr:`Stage.cost` along a path from it through the stages that need it."""
+    children = _children(stages)
     cost = {s.name: float(s.cost or 0.0) for s in stages}
     paths: dict[str, float] = {}
 
@@ -300,11 +306,7 @@ def _critical_paths(stages: Sequence[Stage]) -> dict[str, float]:
 
 def _dependent_counts(stages: Sequence[Stage]) -> dict[str, int]:
     """Per stage, the number of stages that need it directly or indirectly."""
-    children: dict[str, set[str]] = {s.name: set() for s in stages}
-    for s in stages:
-        for i in s.inputs:
-            if i in children:
-                children[i].add(s.name)
+    children = _children(stages)
 
     def below(name: str, seen: set[str]) -> set[str]:
         for child in children[name] - seen:
