@@ -26,11 +26,15 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from lerobot_safety.checkpoints import sha256_file
+from lerobot_safety.reproduce.launcher import current as current_launcher
+from lerobot_safety.reproduce.launcher import serving as launcher_serving
+from lerobot_safety.reproduce.launcher import stage_env
 
 MANIFEST = "manifest.json"
 
@@ -153,8 +157,10 @@ class Pipeline:
         """Run ``stage`` like :meth:`run`, but compute it in a fresh worker process that rebuilds it from
         ``stage.rebuild`` (:mod:`lerobot_safety.reproduce.worker`); its result is then checked and adopted here.
 
-        The worker inherits this process's environment, stdout and stderr (progress bars). Raises
-        :class:`StageWorkerError` with the worker's traceback if it fails.
+        The worker runs in :func:`~lerobot_safety.reproduce.launcher.stage_env` (this process's environment,
+        offline) with this process's stdout and stderr (progress bars): forked from the launcher when
+        :func:`run_graph` started one, else a fresh interpreter. Raises :class:`StageWorkerError` with the worker's
+        traceback if it fails.
         """
         if stage.rebuild is None:
             raise ValueError(f"stage {stage.name!r} has no rebuild recipe: it can only run in this process")
@@ -166,8 +172,13 @@ class Pipeline:
         error_file.unlink(missing_ok=True)
         request = {"target": stage.rebuild.target, "kwargs": stage.rebuild.kwargs, "stage": stage.name, "key": key,
                    "inputs": {i: self.results[i].data["_key"] for i in stage.inputs}}
-        code = subprocess.call([sys.executable, "-m", "lerobot_safety.reproduce.worker",
-                                json.dumps(request, default=str), str(error_file)])
+        argv = [json.dumps(request, default=str), str(error_file)]
+        env = stage_env()
+        launcher = current_launcher(env)
+        if launcher is not None:  # a fork of a process that has imported LeRobot already (see launcher.py)
+            code = launcher.call("lerobot_safety.reproduce.worker:main", ["lerobot_safety.reproduce.worker", *argv])
+        else:
+            code = subprocess.call([sys.executable, "-m", "lerobot_safety.reproduce.worker", *argv], env=env)
         if code != 0:
             detail = error_file.read_text() if error_file.is_file() else "(it wrote no traceback)"
             error_file.unlink(missing_ok=True)
@@ -248,7 +259,9 @@ def run_graph(nodes: Sequence[tuple[Pipeline, Stage]], jobs: int = 1, workers: b
     running: dict[Future, tuple[Pipeline, Stage]] = {}
     error: BaseException | None = None
     slots = max(1, jobs)
-    with ThreadPoolExecutor(max_workers=slots) as pool:
+    # Worker stages and trainings start from one launcher process that imports LeRobot once (launcher.py).
+    launch = workers and any(s.local and not _here(s, workers) for _, s in nodes)
+    with launcher_serving() if launch else nullcontext(), ThreadPoolExecutor(max_workers=slots) as pool:
         while pending or running:
             if error is None:
                 for node in [(p, s) for p, s in pending if all(i in p.results for i in s.inputs)]:

@@ -1,4 +1,4 @@
-"""Run the stock ``lerobot-train`` in a subprocess (the code path a user runs), with a progress bar."""
+"""Run the stock ``lerobot-train`` in a process of its own (the code path a user runs), with a progress bar."""
 
 from __future__ import annotations
 
@@ -8,10 +8,15 @@ import re
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
+
+from lerobot_safety.reproduce.launcher import current as current_launcher
+from lerobot_safety.reproduce.launcher import stage_env
 
 _STEP = re.compile(r"\bstep:(\d+(?:\.\d+)?)([KMB]?)\b")
 _METRIC = re.compile(r"\b([a-z_]+):(-?\d+(?:\.\d+)?(?:e[-+]?\d+)?)\b")
@@ -60,6 +65,30 @@ def train_command(config_path: str | Path, output_dir: str | Path, overrides: di
     return cmd
 
 
+@contextmanager
+def _started(cmd: list[str]) -> Iterator[tuple[Iterable[str], Callable[[], int]]]:
+    """``cmd`` started in :func:`~lerobot_safety.reproduce.launcher.stage_env`: its output lines (stdout and
+    stderr) and a function that waits for its exit status. A plain ``lerobot-train`` command forks from the
+    running launcher when there is one (LeRobot's entry point with the same ``sys.argv``, without importing
+    LeRobot again); anything else (``accelerate launch``) is a subprocess."""
+    env = stage_env()
+    launcher = current_launcher(env) if cmd[0] == _console_script("lerobot-train") else None
+    if launcher is None:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        assert proc.stdout is not None
+        with proc.stdout:
+            yield proc.stdout, proc.wait
+        return
+    read_fd, write_fd = os.pipe()
+    try:
+        child = launcher.start("lerobot.scripts.lerobot_train:main", ["lerobot-train", *cmd[1:]], stdout=write_fd,
+                               stderr=write_fd)
+    finally:
+        os.close(write_fd)  # the child holds its own copy: the output ends when the child does
+    with open(read_fd, encoding="utf-8", errors="replace") as output:
+        yield output, lambda: launcher.wait(child)
+
+
 def lerobot_train(
     config_path: str | Path,
     output_dir: str | Path,
@@ -78,17 +107,12 @@ def lerobot_train(
         shutil.rmtree(output_dir)  # lerobot-train refuses an existing output_dir unless resuming
     cmd = train_command(config_path, output_dir, overrides, steps)
     log_file = output_dir.parent / f"{output_dir.name}.log"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    # Torch uses every core by default; with data-loader workers beside it that oversubscribes small
-    # machines badly (measured 2x slower updates on 2 cores). A user's own setting wins.
-    env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) // 2)))
     last_metrics: dict[str, float] = {}
     tail: list[str] = []
-    with open(log_file, "w") as log, tqdm(total=steps, desc=desc, unit="step", disable=not progress) as bar:
+    with open(log_file, "w") as log, tqdm(total=steps, desc=desc, unit="step", disable=not progress) as bar, \
+            _started(cmd) as (lines, wait_exit):
         log.write(" ".join(cmd) + "\n")
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        assert proc.stdout is not None
-        for line in proc.stdout:
+        for line in lines:
             log.write(line)
             tail = (tail + [line])[-40:]
             match = _STEP.search(line)
@@ -97,7 +121,7 @@ def lerobot_train(
                 bar.update(max(0, min(done, steps) - bar.n))
                 last_metrics = parse_log_metrics(line)
                 bar.set_postfix(loss=last_metrics.get("loss"))
-        code = proc.wait()
+        code = wait_exit()
         bar.update(steps - bar.n) if code == 0 else None
     if code != 0:
         raise RuntimeError(f"lerobot-train failed (exit {code}); log {log_file}:\n{''.join(tail)}")
