@@ -8,10 +8,11 @@ second and then runs exactly the code the fresh process ran: the worker's ``main
 entry point (``lerobot.scripts.lerobot_train:main``, the console script's function) with the same ``sys.argv``.
 
 What the child gets, so that it computes what a fresh process would:
-- the launcher's environment, which is fixed when it starts (:func:`stage_env` of the process that starts it). A
-  request is only served when the caller's :func:`stage_env` equals it; otherwise the caller starts a plain
-  subprocess, as before. Libraries read some variables only at import (``OMP_NUM_THREADS`` for the thread pools,
-  ``HF_HUB_OFFLINE``), which is why the environment cannot change per request;
+- the caller's environment (:func:`stage_env`). Libraries read some variables only when they are imported
+  (``OMP_NUM_THREADS`` for the thread pools, ``HF_HUB_OFFLINE``, ``MUJOCO_GL``; :data:`STARTUP_PREFIXES`), and
+  the launcher has imported them already: a caller whose values of these differ from the launcher's starts a
+  plain subprocess instead, as before, and says which variables differ. Variables that the launcher's own imports
+  set (``cv2`` sets ``LD_LIBRARY_PATH``) keep the launcher's value, as they would in a fresh process;
 - the caller's working directory and ``sys.argv``, and its stdout / stderr (or a pipe of the caller's), passed
   as file descriptors over a Unix socket;
 - a normal end: non-daemon threads are joined and the ``atexit`` handlers run (multiprocessing's among them, which
@@ -48,7 +49,26 @@ ADDRESS_VAR = "LEROBOT_SAFETY_LAUNCHER"  # the socket of the launcher serving th
 DEFAULT_PRELOAD = ("lerobot.scripts.lerobot_train", "lerobot.utils.import_utils:register_third_party_plugins",
                    "lerobot_safety.reproduce.worker", "lerobot_safety.reproduce.studies")
 _HEADER = struct.Struct("!Q")
-_READY = b"ready\n"
+_READY = "ready "  # then the JSON of the launcher's environment after its imports
+
+
+def _differences(a: Mapping[str, str], b: Mapping[str, str]) -> set[str]:
+    return {k for k in set(a) | set(b) if a.get(k) != b.get(k)}
+
+
+# Variables read when the interpreter starts or when the preloaded libraries are imported (thread pools, Hub and
+# dataset paths and offline switches, the MuJoCo GL backend, the dynamic loader): a child of the launcher cannot
+# take another value of these from its caller. Every other variable is the caller's own.
+STARTUP_PREFIXES = ("PYTHON", "LD_", "OMP_", "MKL_", "OPENBLAS_", "GOTO", "KMP_", "HF_", "HUGGINGFACE", "TRANSFORMERS",
+                    "DIFFUSERS", "TORCH", "PYTORCH", "CUDA", "NVIDIA", "MUJOCO", "PYOPENGL", "EGL", "LEROBOT",
+                    "WANDB", "TOKENIZERS")
+
+
+def env_mismatch(env: Mapping[str, str], served: Mapping[str, str], set_by_imports: Iterable[str]) -> set[str]:
+    """The start-up variables (:data:`STARTUP_PREFIXES`) in which ``env`` differs from a launcher's environment
+    ``served``, apart from those its imports set (``cv2`` sets ``LD_LIBRARY_PATH``, say): those a fresh process
+    would set the same way once it had imported the same modules, whatever the caller has imported so far."""
+    return {k for k in _differences(env, served) - set(set_by_imports) if k.startswith(STARTUP_PREFIXES)}
 
 
 def stage_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -69,17 +89,22 @@ class LauncherError(RuntimeError):
 class _Client:
     """Sends requests to the launcher listening at ``address``."""
 
-    def __init__(self, address: str):
+    def __init__(self, address: str, set_by_imports: Iterable[str] = ()):
         self.address = address
+        self.set_by_imports = set(set_by_imports)  # passed on to the children (see :func:`env_mismatch`)
 
-    def start(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None) -> int:
+    def start(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None,
+              env: Mapping[str, str] | None = None) -> int:
         """Fork a child that runs ``target`` (``"module:function"``, called without arguments, reading ``sys.argv``)
-        with ``sys.argv = argv``, this process's working directory, and ``stdout`` / ``stderr`` file descriptors
+        with ``sys.argv = argv``, this process's working directory, ``env`` (default: :func:`stage_env`; the
+        variables the launcher's imports set keep their value there) and ``stdout`` / ``stderr`` file descriptors
         (default: this process's; the child has its own copies once this returns). Returns the handle that
         :meth:`wait` takes."""
         status_r, status_w = os.pipe()
         try:
-            payload = json.dumps({"target": target, "argv": argv, "cwd": os.getcwd()}).encode()
+            payload = json.dumps({"target": target, "argv": argv, "cwd": os.getcwd(),
+                                  "env": stage_env() if env is None else dict(env),
+                                  "set_by_imports": sorted(self.set_by_imports)}).encode()
             fds = [status_w, 1 if stdout is None else stdout, 2 if stderr is None else stderr]
             with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as conn:
                 conn.connect(self.address)
@@ -101,9 +126,10 @@ class _Client:
             reply = status.read().strip()
         return int(reply) if reply else -1
 
-    def call(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None) -> int:
+    def call(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None,
+             env: Mapping[str, str] | None = None) -> int:
         """:meth:`start` and :meth:`wait`."""
-        return self.wait(self.start(target, argv, stdout=stdout, stderr=stderr))
+        return self.wait(self.start(target, argv, stdout=stdout, stderr=stderr, env=env))
 
 
 class Launcher(_Client):
@@ -124,21 +150,29 @@ class Launcher(_Client):
         with self._lock:
             if self._ready is None:
                 assert self._proc.stdout is not None
-                self._ready = self._proc.stdout.readline() == _READY
+                line = self._proc.stdout.readline().decode()
+                self._ready = line.startswith(_READY)
+                if self._ready:
+                    self.set_by_imports = _differences(self.env, json.loads(line[len(_READY):]))
                 self._proc.stdout.close()
                 if not self._ready:
                     print(f"lerobot_safety: the launcher failed to start (exit {self._proc.wait()}); stages start "
                           "plain processes instead", file=sys.stderr)
             return self._ready and self._proc.poll() is None
 
+    def mismatch(self, env: Mapping[str, str]) -> set[str]:
+        """The variables that keep a child of this launcher from running in ``env`` (see :func:`env_mismatch`)."""
+        return env_mismatch(env, self.env, self.set_by_imports) if self.ready() else set()
+
     def serves(self, env: Mapping[str, str]) -> bool:
         """Whether a child of this launcher runs in ``env`` (else the caller starts a plain process)."""
-        return dict(env) == self.env and self.ready()
+        return self.ready() and not self.mismatch(env)
 
-    def start(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None) -> int:
+    def start(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None,
+              env: Mapping[str, str] | None = None) -> int:
         if not self.ready():
             raise LauncherError("the launcher process is not running (see its error above)")
-        return super().start(target, argv, stdout=stdout, stderr=stderr)
+        return super().start(target, argv, stdout=stdout, stderr=stderr, env=env)
 
     def close(self) -> None:
         if self._proc.poll() is None:
@@ -154,17 +188,32 @@ class Launcher(_Client):
 
 
 _current: Launcher | None = None  # the launcher :func:`serving` started in this process
-_served_env: dict[str, str] | None = None  # in a launcher's child: the environment its launcher serves
+# In a launcher's child: the environment its launcher serves (after its imports), and the variables they set.
+_served_env: dict[str, str] | None = None
+_set_by_imports: set[str] = set()
+_warned: set[frozenset[str]] = set()
 
 
 def current(env: Mapping[str, str]) -> _Client | None:
     """Where a child in ``env`` can start from this process, if anywhere: the launcher :func:`serving` started
     here, or, in a launcher's child, its own launcher (a ``lerobot-train`` that a worker stage starts)."""
     if _current is not None:
-        return _current if _current.serves(env) else None
-    if _served_env is not None and dict(env) == _served_env:
-        return _Client(_served_env[ADDRESS_VAR])
-    return None
+        if not _current.ready():
+            return None
+        differ = _current.mismatch(env)
+        client: _Client | None = _current
+    elif _served_env is not None:
+        differ = env_mismatch(env, _served_env, _set_by_imports)
+        client = _Client(_served_env[ADDRESS_VAR], _set_by_imports)
+    else:
+        return None
+    if differ:
+        if frozenset(differ) not in _warned:
+            _warned.add(frozenset(differ))
+            print(f"lerobot_safety: the environment differs from the launcher's in {sorted(differ)}; starting a "
+                  "plain process instead", file=sys.stderr)
+        return None
+    return client
 
 
 @contextmanager
@@ -211,18 +260,18 @@ def _recv_exact(conn: socket.socket, size: int) -> bytes:
 def serve(address: str, preload: list[str]) -> None:
     """The launcher process: import ``preload`` (``module`` or ``module:function`` to call once), say ready on
     stdout, then fork a child per request until terminated."""
+    global _served_env
     for spec in preload:
         obj = _resolve(spec)
         if ":" in spec:
             obj()
+    _served_env = dict(os.environ)  # after the imports: what a fresh process reaches too once it has made them
     server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     server.bind(address)
     server.listen(16)
-    global _served_env
-    _served_env = dict(os.environ)  # after the imports: what a fresh process would have reached too
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the children; their status comes by pipe
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
-    sys.stdout.buffer.write(_READY)
+    sys.stdout.write(_READY + json.dumps(_served_env) + "\n")
     sys.stdout.flush()
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
     while True:
@@ -259,6 +308,12 @@ def serve(address: str, preload: list[str]) -> None:
 
 
 def _child(request: dict, status: int, stdout: int, stderr: int) -> None:
+    global _set_by_imports
+    _set_by_imports = set(request["set_by_imports"])
+    assert _served_env is not None
+    os.environ.clear()
+    os.environ.update({k: v for k, v in request["env"].items() if k not in _set_by_imports})
+    os.environ.update({k: _served_env[k] for k in _set_by_imports if k in _served_env})
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # the child waits for its own subprocesses
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     os.dup2(stdout, 1)

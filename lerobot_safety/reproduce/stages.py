@@ -176,7 +176,8 @@ class Pipeline:
         env = stage_env()
         launcher = current_launcher(env)
         if launcher is not None:  # a fork of a process that has imported LeRobot already (see launcher.py)
-            code = launcher.call("lerobot_safety.reproduce.worker:main", ["lerobot_safety.reproduce.worker", *argv])
+            code = launcher.call("lerobot_safety.reproduce.worker:main", ["lerobot_safety.reproduce.worker", *argv],
+                                 env=env)
         else:
             code = subprocess.call([sys.executable, "-m", "lerobot_safety.reproduce.worker", *argv], env=env)
         if code != 0:

@@ -65,28 +65,36 @@ def train_command(config_path: str | Path, output_dir: str | Path, overrides: di
     return cmd
 
 
+def entry_point(script: str) -> str | None:
+    """The ``module:function`` an installed console script runs (``lerobot-train``: LeRobot's own entry point)."""
+    from importlib.metadata import entry_points
+
+    found = entry_points(group="console_scripts", name=script)
+    return next(iter(found)).value if found else None
+
+
 @contextmanager
-def _started(cmd: list[str]) -> Iterator[tuple[Iterable[str], Callable[[], int]]]:
+def _started(cmd: list[str]) -> Iterator[tuple[Iterable[str], Callable[[], int], str]]:
     """``cmd`` started in :func:`~lerobot_safety.reproduce.launcher.stage_env`: its output lines (stdout and
-    stderr) and a function that waits for its exit status. A plain ``lerobot-train`` command forks from the
+    stderr), a function that waits for its exit status, and how it started (``"subprocess"`` or ``"fork"``). A plain ``lerobot-train`` command forks from the
     running launcher when there is one (LeRobot's entry point with the same ``sys.argv``, without importing
     LeRobot again); anything else (``accelerate launch``) is a subprocess."""
     env = stage_env()
-    launcher = current_launcher(env) if cmd[0] == _console_script("lerobot-train") else None
+    target = entry_point("lerobot-train") if cmd[0] == _console_script("lerobot-train") else None
+    launcher = current_launcher(env) if target else None
     if launcher is None:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         assert proc.stdout is not None
         with proc.stdout:
-            yield proc.stdout, proc.wait
+            yield proc.stdout, proc.wait, "subprocess"
         return
     read_fd, write_fd = os.pipe()
     try:
-        child = launcher.start("lerobot.scripts.lerobot_train:main", ["lerobot-train", *cmd[1:]], stdout=write_fd,
-                               stderr=write_fd)
+        child = launcher.start(target, ["lerobot-train", *cmd[1:]], stdout=write_fd, stderr=write_fd, env=env)
     finally:
         os.close(write_fd)  # the child holds its own copy: the output ends when the child does
     with open(read_fd, encoding="utf-8", errors="replace") as output:
-        yield output, lambda: launcher.wait(child)
+        yield output, lambda: launcher.wait(child), "fork"
 
 
 def lerobot_train(
@@ -110,8 +118,9 @@ def lerobot_train(
     last_metrics: dict[str, float] = {}
     tail: list[str] = []
     with open(log_file, "w") as log, tqdm(total=steps, desc=desc, unit="step", disable=not progress) as bar, \
-            _started(cmd) as (lines, wait_exit):
+            _started(cmd) as (lines, wait_exit, how):
         log.write(" ".join(cmd) + "\n")
+        log.write("# started by forking the stage launcher\n" if how == "fork" else "# started as a fresh process\n")
         for line in lines:
             log.write(line)
             tail = (tail + [line])[-40:]
