@@ -49,6 +49,8 @@ ADDRESS_VAR = "LEROBOT_SAFETY_LAUNCHER"  # the socket of the launcher serving th
 DEFAULT_PRELOAD = ("lerobot.scripts.lerobot_train", "lerobot.utils.import_utils:register_third_party_plugins",
                    "lerobot_safety.reproduce.worker", "lerobot_safety.reproduce.studies")
 _HEADER = struct.Struct("!Q")
+_PARENT_POLL_S = 2.0  # how often an idle launcher checks that the process that started it is still there
+_REQUEST_TIMEOUT_S = 30.0  # a caller that connects must send its request within this time
 _READY = "ready "  # then the JSON of the launcher's environment after its imports
 
 
@@ -259,8 +261,11 @@ def _recv_exact(conn: socket.socket, size: int) -> bytes:
 
 def serve(address: str, preload: list[str]) -> None:
     """The launcher process: import ``preload`` (``module`` or ``module:function`` to call once), say ready on
-    stdout, then fork a child per request until terminated."""
+    stdout, then fork a child per request until terminated or until the process that started it is gone (a killed
+    ``reproduce`` leaves no launcher behind; children already started run on, as subprocesses would)."""
     global _served_env
+    parent = os.getppid()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the children and the parent, which stops this one
     for spec in preload:
         obj = _resolve(spec)
         if ":" in spec:
@@ -269,13 +274,20 @@ def serve(address: str, preload: list[str]) -> None:
     server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     server.bind(address)
     server.listen(16)
+    server.settimeout(_PARENT_POLL_S)
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the children; their status comes by pipe
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
     sys.stdout.write(_READY + json.dumps(_served_env) + "\n")
     sys.stdout.flush()
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
     while True:
-        conn, _ = server.accept()
+        try:
+            conn, _ = server.accept()
+        except TimeoutError:
+            if os.getppid() != parent:
+                os._exit(0)
+            continue
+        conn.settimeout(_REQUEST_TIMEOUT_S)
         fds: list[int] = []
         try:
             header, fds, _, _ = socket.recv_fds(conn, _HEADER.size, 3)
@@ -316,6 +328,7 @@ def _child(request: dict, status: int, stdout: int, stderr: int) -> None:
     os.environ.update({k: _served_env[k] for k in _set_by_imports if k in _served_env})
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # the child waits for its own subprocesses
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     os.dup2(stdout, 1)
     os.dup2(stderr, 2)
     for fd in {stdout, stderr} - {1, 2}:

@@ -219,3 +219,31 @@ def test_a_forked_lerobot_train_trains_the_same_model_as_a_fresh_one(tiny_unicyc
     assert forked[1] == fresh[1]  # the same weights, bit for bit
     log = (tmp_path / "forked" / "train.log").read_text()
     assert log.startswith(train_mod._console_script("lerobot-train")) and "End of training" in log
+
+
+def test_a_launcher_whose_parent_was_killed_exits(tmp_path):
+    """A killed ``reproduce`` leaves no launcher process behind."""
+    import subprocess
+    import sys
+    import time
+
+    script = ("import os, sys\n"
+              "from lerobot_safety.reproduce.launcher import Launcher\n"
+              "la = Launcher(['json'])\n"
+              "assert la.ready()\n"
+              "print(la._proc.pid, flush=True)\n"
+              "os._exit(0)  # as if killed: nothing closes the launcher\n")
+    with open(tmp_path / "stderr.txt", "w") as err:  # the launcher keeps its copy of stderr: not a pipe to wait on
+        done = subprocess.run([sys.executable, "-c", script], check=False, stdout=subprocess.PIPE, stderr=err,
+                              text=True, timeout=300)
+    assert done.returncode == 0, (tmp_path / "stderr.txt").read_text()
+    pid = int(done.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.5)
+    os.kill(pid, 9)
+    pytest.fail(f"the launcher {pid} outlived the process that started it by 30 s")
