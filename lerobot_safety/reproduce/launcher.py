@@ -166,10 +166,6 @@ class Launcher(_Client):
         """The variables that keep a child of this launcher from running in ``env`` (see :func:`env_mismatch`)."""
         return env_mismatch(env, self.env, self.set_by_imports) if self.ready() else set()
 
-    def serves(self, env: Mapping[str, str]) -> bool:
-        """Whether a child of this launcher runs in ``env`` (else the caller starts a plain process)."""
-        return self.ready() and not self.mismatch(env)
-
     def start(self, target: str, argv: list[str], *, stdout: int | None = None, stderr: int | None = None,
               env: Mapping[str, str] | None = None) -> int:
         if not self.ready():

@@ -154,7 +154,7 @@ class Pipeline:
         return self._take(name, manifest, skipped=True)
 
     def run_in_worker(self, stage: Stage) -> StageResult:
-        """Run ``stage`` like :meth:`run`, but compute it in a fresh worker process that rebuilds it from
+        """Run ``stage`` like :meth:`run`, but compute it in a worker process of its own that rebuilds it from
         ``stage.rebuild`` (:mod:`lerobot_safety.reproduce.worker`); its result is then checked and adopted here.
 
         The worker runs in :func:`~lerobot_safety.reproduce.launcher.stage_env` (this process's environment,

@@ -76,9 +76,10 @@ def entry_point(script: str) -> str | None:
 @contextmanager
 def _started(cmd: list[str]) -> Iterator[tuple[Iterable[str], Callable[[], int], str]]:
     """``cmd`` started in :func:`~lerobot_safety.reproduce.launcher.stage_env`: its output lines (stdout and
-    stderr), a function that waits for its exit status, and how it started (``"subprocess"`` or ``"fork"``). A plain ``lerobot-train`` command forks from the
-    running launcher when there is one (LeRobot's entry point with the same ``sys.argv``, without importing
-    LeRobot again); anything else (``accelerate launch``) is a subprocess."""
+    stderr), a function that waits for its exit status, and how it started (``"subprocess"`` or ``"fork"``).
+    A plain ``lerobot-train`` command forks from the running launcher when there is one (LeRobot's entry point
+    with the same ``sys.argv``, without importing LeRobot again); anything else (``accelerate launch``) is a
+    subprocess."""
     env = stage_env()
     target = entry_point("lerobot-train") if cmd[0] == _console_script("lerobot-train") else None
     launcher = current_launcher(env) if target else None

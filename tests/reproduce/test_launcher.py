@@ -160,11 +160,12 @@ def test_serving_names_its_socket_only_inside_the_block_and_stops_the_process(he
     assert current(stage_env()) is None
 
 
-def test_a_launcher_that_cannot_start_serves_nothing(helpers, capfd):
+def test_a_launcher_that_cannot_start_serves_nothing(helpers, capfd, monkeypatch):
     broken = Launcher(["no_such_module_for_the_launcher"])
     try:
         assert not broken.ready()
-        assert not broken.serves(broken.env)
+        monkeypatch.setattr(launcher_mod, "_current", broken)
+        assert current(broken.env) is None  # its callers start plain processes
         assert "failed to start" in capfd.readouterr().err
     finally:
         broken.close()
