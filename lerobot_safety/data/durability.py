@@ -91,13 +91,39 @@ def write_bytes_atomically(path: Path, data: bytes) -> None:
         raise
 
 
-def write_json_atomically(path: Path, data: Any) -> None:
-    write_bytes_atomically(Path(path), (json.dumps(data, indent=2) + "\n").encode())
+def write_json_atomically(path: Path, data: Any, indent: int | None = 2) -> None:
+    """``data`` as JSON at ``path``, atomically; ``indent=None`` writes it compact (Python's C encoder: a
+    large record, such as a commit listing every file of a long recording, is encoded several times faster)."""
+    text = json.dumps(data, indent=indent) if indent is not None else json.dumps(data, separators=(",", ":"))
+    write_bytes_atomically(Path(path), (text + "\n").encode())
+
+
+def _episode_file_sizes(root: Path) -> dict[str, int]:
+    """Size of every regular file under :data:`EPISODE_DIRS`, by POSIX path relative to ``root``.
+
+    A commit lists every file, so one is written per saved episode over a folder that grows by an episode's
+    files each time: ``os.scandir`` (file types from the directory entries) keeps that walk cheap where
+    ``Path.rglob`` plus a ``stat`` per file made a long recording's commits grow quadratically in cost.
+    """
+    sizes: dict[str, int] = {}
+    pending = [(root / d, d) for d in EPISODE_DIRS]
+    while pending:
+        folder, rel = pending.pop()
+        try:
+            entries = list(os.scandir(folder))
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        for entry in entries:
+            name = f"{rel}/{entry.name}"
+            if entry.is_dir(follow_symlinks=False):
+                pending.append((Path(entry.path), name))
+            elif entry.is_file():
+                sizes[name] = entry.stat().st_size
+    return sizes
 
 
 def _episode_files(root: Path) -> list[str]:
-    return sorted(p.relative_to(root).as_posix() for d in EPISODE_DIRS if (root / d).is_dir()
-                  for p in (root / d).rglob("*") if p.is_file())
+    return sorted(_episode_file_sizes(root))
 
 
 def read_commit(root: str | Path) -> dict | None:
@@ -118,8 +144,7 @@ def write_commit(root: str | Path, previous: dict | None = None) -> dict:
     root = Path(root)
     known = (previous or {}).get("files", {})
     files = {}
-    for rel in _episode_files(root):
-        size = (root / rel).stat().st_size
+    for rel, size in sorted(_episode_file_sizes(root).items()):
         old = known.get(rel)
         files[rel] = old if old is not None and old["size"] == size else {"size": size,
                                                                          "sha256": sha256_file(root / rel)}
@@ -133,7 +158,7 @@ def write_commit(root: str | Path, previous: dict | None = None) -> dict:
         "meta": {k: None if v is None else base64.b64encode(v).decode() for k, v in meta.items()},
         "files": files,
     }
-    write_json_atomically(root / COMMIT_FILE, commit)
+    write_json_atomically(root / COMMIT_FILE, commit, indent=None)
     return commit
 
 

@@ -186,6 +186,28 @@ next to the ``N x D`` data), wider ones by L-BFGS; both minimise the same strict
 _HESSIAN_ROWS = 16384  # rows per block of the Newton Hessian's accumulation
 
 
+def _logistic_hessian(x: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``[x, 1]^T diag(s) [x, 1]`` (``s >= 0``), without the penalty: the Newton Hessian of the mean BCE.
+
+    The ``x`` block is a symmetric rank-k update of ``sqrt(s) * x`` (BLAS ``dsyrk``: half the multiplications
+    of a general product), accumulated over blocks of ``_HESSIAN_ROWS`` rows so the scaled copy stays small.
+    """
+    n, d = x.shape
+    upper = np.zeros((d, d), order="F")
+    col = np.zeros(d)
+    root = np.sqrt(s)
+    for lo in range(0, n, _HESSIAN_ROWS):
+        xs = x[lo:lo + _HESSIAN_ROWS] * root[lo:lo + _HESSIAN_ROWS, None]
+        # xs is C-ordered [rows, d], so xs.T is a Fortran-ordered [d, rows] view: dsyrk reads it without a copy
+        upper = scipy.linalg.blas.dsyrk(1.0, xs.T, beta=1.0, c=upper, trans=0, lower=0, overwrite_c=1)
+        col += xs.T @ root[lo:lo + _HESSIAN_ROWS]
+    hess = np.empty((d + 1, d + 1))
+    hess[:d, :d] = np.triu(upper) + np.triu(upper, 1).T
+    hess[:d, d] = hess[d, :d] = col
+    hess[d, d] = s.sum()
+    return hess
+
+
 def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
                   init: np.ndarray | None = None, weights: np.ndarray | None = None) -> np.ndarray:
     """Fit ``p(y=1|x) = sigmoid(x @ w + b)``; returns ``theta = [w, b]``.
@@ -235,13 +257,7 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, max_iter: int,
         p = _sigmoid(z)
         grad = gradient(theta, p)
         s = wts * p * (1.0 - p) / n
-        hess = np.zeros((d + 1, d + 1))
-        for lo in range(0, n, _HESSIAN_ROWS):  # rows in blocks: the weighted copy stays small
-            xs = x[lo:lo + _HESSIAN_ROWS] * s[lo:lo + _HESSIAN_ROWS, None]
-            hess[:d, :d] += xs.T @ x[lo:lo + _HESSIAN_ROWS]
-            hess[:d, d] += xs.sum(axis=0)
-        hess[d, :d] = hess[:d, d]
-        hess[d, d] = s.sum()
+        hess = _logistic_hessian(x, s)
         hess[np.diag_indices(d + 1)] += ridge + 1e-12  # the bias block alone is singular if every p saturates
         try:
             step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(hess), grad)

@@ -22,6 +22,27 @@ from lerobot_safety.data.writer import SafetyDatasetWriter
 SETTINGS = {"seed": 4, "image_size": 16, "max_steps": 40}
 
 
+def test_commit_lists_every_file_under_the_episode_folders_with_its_size(tmp_path):
+    """The commit's walk (os.scandir) against Path.rglob: nested and hidden files, a file symlink, nothing
+    outside the episode folders, no folders."""
+    root = tmp_path / "ds"
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta" / "episodes" / "chunk-000" / "deep").mkdir(parents=True)
+    (root / "images" / "frame").mkdir(parents=True)  # staging frames of an unsaved episode: not listed
+    (root / "data" / "chunk-000" / "file-000.parquet").write_bytes(b"x" * 17)
+    (root / "meta" / "episodes" / "chunk-000" / "deep" / ".hidden").write_bytes(b"yy")
+    (root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").write_bytes(b"")
+    (root / "meta" / "info.json").write_text("{}")
+    (root / "images" / "frame" / "0.png").write_bytes(b"z")
+    os.symlink(root / "data" / "chunk-000" / "file-000.parquet", root / "data" / "link.parquet")
+    expected = {p.relative_to(root).as_posix(): p.stat().st_size for d in durability.EPISODE_DIRS
+                if (root / d).is_dir() for p in (root / d).rglob("*") if p.is_file()}
+    assert durability._episode_file_sizes(root) == expected
+    assert expected == {"data/chunk-000/file-000.parquet": 17, "data/link.parquet": 17,
+                        "meta/episodes/chunk-000/deep/.hidden": 2, "meta/episodes/chunk-000/file-000.parquet": 0}
+    assert durability._episode_files(root) == sorted(expected)
+
+
 def _snapshot(root):
     """Every file of a dataset, parsed (parquet tables, JSON), keyed by its path: equal snapshots = equal data."""
     out = {}

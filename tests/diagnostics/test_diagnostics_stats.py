@@ -231,6 +231,25 @@ def test_probe_fit_reaches_the_unique_optimum_of_the_penalised_likelihood(monkey
         np.testing.assert_allclose(stats_mod._fit_logistic(x, y, l2, max_iter=500), theta, rtol=1e-7, atol=1e-9)
 
 
+@pytest.mark.parametrize("block", [7, 16384])
+def test_newton_hessian_is_the_weighted_gram_matrix_of_the_features_and_bias(monkeypatch, block):
+    """The Newton Hessian (symmetric rank-k updates over row blocks) against [x, 1]^T diag(s) [x, 1] summed
+    row by row: symmetric, and equal in every entry."""
+    rng = np.random.default_rng(11)
+    n, d = 45, 6
+    x = rng.normal(size=(n, d))
+    s = rng.random(n)
+    s[:5] = 0.0  # saturated probabilities contribute nothing
+    monkeypatch.setattr(stats_mod, "_HESSIAN_ROWS", block)
+    expected = np.zeros((d + 1, d + 1))
+    for xi, si in zip(x, s, strict=True):
+        row = np.append(xi, 1.0)
+        expected += si * np.outer(row, row)
+    hess = stats_mod._logistic_hessian(x, s)
+    np.testing.assert_allclose(hess, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(hess, hess.T)
+
+
 def _true_normalized_mi(prior: float, separation: float) -> float:
     """I(Y;X)/H(Y) for y ~ Bernoulli(prior), x | y ~ N(mu_y, I) with |mu_1 - mu_0| = separation.
 
