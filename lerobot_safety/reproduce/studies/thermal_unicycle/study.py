@@ -64,7 +64,7 @@ class Profile:
     probe_seeds: int = 1
     # Extra episodes recorded with their own seed for the observability probe only (never trained on); 0:
     # the probe uses the held-out split. Its interval narrows like 1/sqrt(trajectories).
-    diagnostics_episodes: int = 750
+    diagnostics_episodes: int = 500
     # The probe keeps every k-th frame of a trajectory (neighbouring frames carry nearly the same information).
     probe_frame_stride: int = 4
     rollout_max_windows: int = 2000
@@ -73,7 +73,7 @@ class Profile:
     calibration_alpha: float = 0.12
     # The conformal eps is an order statistic of the calibration failures' scores: the issue asks for >= 20 of
     # them (each calibration episode is one nominal run, and not every run fails), and >= 20 evaluation episodes.
-    calibration_episodes: int = 28
+    calibration_episodes: int = 24
     heldout_calibration_episodes: int = 10
     shield_eval_episodes: int = 20
     batch_size: int = 4
@@ -112,7 +112,7 @@ class ThermalUnicycleStudy(WorldModelStudy):
     configs = CONFIGS
     registered_by = __package__  # its __init__ registers the study
     evaluation_split = "heldout"
-    diagnostics_in_stages = True  # its probes take minutes each (750 trajectories)
+    diagnostics_in_stages = True  # its probes take minutes each (hundreds of trajectories)
     closed_loop_rate = "escape"
 
     def closed_loop_env(self):
