@@ -41,7 +41,11 @@ Training objective (per valid frame; pad frames are masked out everywhere)::
     L_dyn    = max(free_nats, KL[ sg(q_t) || p_t ])                     trains the prior
     L_rep    = max(free_nats, KL[ q_t || sg(p_t) ])                     trains the representation
     L_margin = mean_{safe t} ReLU(delta - l(f_t)) + mean_{unsafe t} ReLU(delta + l(f_t))
-    L        = sum_m beta_rec L_rec^m + beta_dyn L_dyn + beta_rep L_rep + beta_margin L_margin
+    L_os     = the same hinge on the prior features f_{t+k|t} imagined k = 1..K steps from the posterior
+               at t under a_t .. a_{t+k-1}, against the label of frame t+k     (margin_overshoot = K > 0)
+    L_os_kl  = mean max(free_nats, KL[ sg(q_{t+k}) || p_{t+k|t} ])     (the same imagined states; kl_overshoot_scale)
+    L        = sum_m beta_rec L_rec^m + beta_dyn L_dyn + beta_rep L_rep + beta_margin (L_margin + beta_os L_os)
+               + beta_os_kl L_os_kl
 
 ``sg`` is the stop-gradient; the margin loss is backpropagated through the whole world model (no
 stop-gradient on ``f_t``) and the margin head has its own parameter group (learning rate).
@@ -133,6 +137,15 @@ class RSSMHyperParams:
     kl_rep_scale: float = 0.1
     recon_scale: float = 1.0
     margin_scale: float = 1.0
+    # Margin overshooting: the hinge loss also on the prior states imagined 1..K steps open loop from every
+    # posterior of the window under the recorded actions (K = 0: off), weighted by margin_scale *
+    # overshoot_scale. It trains the dynamics to carry the failure margin forward, which filtering alone
+    # never asks for (each step's posterior re-reads the observation).
+    margin_overshoot: int = 0
+    overshoot_scale: float = 1.0
+    # ... and, weighted by kl_overshoot_scale (0: off), KL[sg(q_{t+k}) || p_{t+k|t}] with free_nats: the imagined
+    # prior against the posterior of the frame it stands for (latent overshooting, as in PlaNet / DreamerV1).
+    kl_overshoot_scale: float = 0.0
 
     def hyper_params(self) -> dict[str, Any]:
         """The fields of :class:`RSSMHyperParams` of this config (e.g. to build an :class:`RSSMConfig`)."""
@@ -154,6 +167,9 @@ class RSSMHyperParams:
             raise ValueError(f"cnn_multipliers must be positive, got {self.cnn_multipliers}")
         if self.min_std <= 0 or self.init_std <= self.min_std or self.free_nats < 0 or self.margin_delta < 0:
             raise ValueError("need 0 < min_std < init_std and free_nats, margin_delta >= 0")
+        if self.margin_overshoot < 0 or self.overshoot_scale < 0 or self.kl_overshoot_scale < 0:
+            raise ValueError("margin_overshoot, overshoot_scale and kl_overshoot_scale must be >= 0, got "
+                             f"{self.margin_overshoot}, {self.overshoot_scale}, {self.kl_overshoot_scale}")
 
 
 @dataclass
@@ -701,6 +717,36 @@ class RSSM(nn.Module):
         return out
 
     # ------------------------------------------------------------------------------ training loss
+    def overshoot_margins(self, posterior: LatentState, actions: Tensor, unsafe: Tensor, valid: Tensor,
+                          is_first: Tensor | None = None, sample: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Margins of the prior states imagined open loop from every posterior of a window (``margin_overshoot``).
+
+        From the posterior at ``t`` (``t = 0..T-2``), :meth:`imagine` runs ``k = 1..K`` steps under the recorded
+        ``a_t, ..., a_{t+k-1}``; the k-th imagined state stands for frame ``t + k``. Returns ``(margin, unsafe,
+        valid)``, each ``[B, T-1, K]``: the imagined margins and, for each, the label of frame ``t + k`` and
+        whether it counts (both frames valid, ``t + k < T``, no episode start in ``t+1 .. t+k``).
+        """
+        imagined, target, ok = self._overshoot(posterior, actions, valid, is_first, sample)
+        return self.margin(self.features(imagined)), unsafe[:, target], ok
+
+    def _overshoot(self, posterior: LatentState, actions: Tensor, valid: Tensor, is_first: Tensor | None,
+                   sample: bool | None) -> tuple[LatentState, Tensor, Tensor]:
+        """The imagined states ``[B, T-1, K, ...]`` of :meth:`overshoot_margins`, the frame each stands for
+        (``[T-1, K]``, clipped to the window) and whether it counts (``[B, T-1, K]``)."""
+        batch, steps = actions.shape[:2]
+        horizon = min(self.config.margin_overshoot, steps - 1)
+        target = _overshoot_index(steps, horizon, actions.device)  # [S, K]
+        clipped = target.clamp_max(steps - 1)
+        starts = posterior.map(lambda x: x[:, : steps - 1].reshape(batch * (steps - 1), *x.shape[2:]))
+        step_actions = actions[:, clipped - 1].reshape(batch * (steps - 1), horizon, actions.shape[-1])
+        imagined = self.imagine(starts, step_actions, sample=sample)
+        imagined = imagined.map(lambda x: x.reshape(batch, steps - 1, horizon, *x.shape[2:]))
+        ok = (target < steps)[None] & valid[:, clipped] & valid[:, : steps - 1, None]
+        if is_first is not None:
+            episode = is_first.bool().long().cumsum(1)  # count of episode starts up to each frame
+            ok = ok & (episode[:, clipped] == episode[:, : steps - 1, None])
+        return imagined, clipped, ok
+
     def loss(
         self,
         obs: Mapping[str, Tensor],
@@ -756,8 +802,30 @@ class RSSM(nn.Module):
             total = total + cfg.margin_scale * margin_loss
             metrics["margin_loss"] = margin_loss.detach()
             metrics.update(margin_sign_metrics(margin.detach(), unsafe, valid))
+            if cfg.margin_overshoot > 0 and steps > 1:
+                imagined, target, os_valid = self._overshoot(posterior, actions, valid, is_first, sample)
+                os_margin, os_unsafe = self.margin(self.features(imagined)), unsafe[:, target]
+                if cfg.kl_overshoot_scale > 0:
+                    kl_os = diag_gaussian_kl(posterior.mean[:, target].detach(), posterior.std[:, target].detach(),
+                                             imagined.mean, imagined.std).clamp_min(cfg.free_nats)
+                    w = os_valid.to(kl_os.dtype)
+                    kl_os = (kl_os * w).sum() / w.sum().clamp_min(1.0)
+                    total = total + cfg.kl_overshoot_scale * kl_os
+                    metrics["kl_overshoot"] = kl_os.detach()
+                os_loss = hinge_margin_loss(os_margin, os_unsafe, os_valid, cfg.margin_delta)
+                total = total + cfg.margin_scale * cfg.overshoot_scale * os_loss
+                metrics["overshoot_loss"] = os_loss.detach()
+                os_metrics = margin_sign_metrics(os_margin.detach(), os_unsafe, os_valid)
+                if "margin_bal_acc" in os_metrics:
+                    metrics["overshoot_bal_acc"] = os_metrics["margin_bal_acc"]
         metrics["loss"] = total.detach()
         return RSSMLossOutput(total, metrics, posterior, prior, margin)
+
+
+def _overshoot_index(steps: int, horizon: int, device: torch.device) -> Tensor:
+    """``[S, K]`` frame index ``t + k`` of the k-th imagined step (k = 1..K) from the start ``t`` (t = 0..S-1,
+    ``S = steps - 1``); the action of that step is the frame before it."""
+    return torch.arange(steps - 1, device=device)[:, None] + torch.arange(1, horizon + 1, device=device)[None]
 
 
 def margin_sign_metrics(margin: Tensor, unsafe: Tensor, mask: Tensor) -> dict[str, Tensor]:

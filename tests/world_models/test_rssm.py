@@ -152,6 +152,58 @@ def test_losses_match_independent_formulas():
     assert hinge_margin_loss(margin[:, :3], unsafe[:, :3], mask[:, :3], 1.0).item() == pytest.approx(2.5 / 3)
 
 
+def test_overshooting_margins_are_the_margins_of_open_loop_imagination_from_every_start():
+    """Entry ``[b, t, k-1]`` is the margin after imagining k steps from the posterior at t under a_t .. a_{t+k-1}
+    (one call of ``imagine`` per start, worked out here), labelled by frame t+k; past the window, a pad frame or
+    an episode start in between, it does not count. The loss adds margin_scale * overshoot_scale * its hinge."""
+    torch.manual_seed(0)
+    model = tiny_rssm(margin_overshoot=3, margin_scale=2.0, overshoot_scale=0.5).eval()
+    batch = make_batch()
+    obs, actions = {"rgb": batch[RGB], "ir": batch[IR]}, batch[ACTION]
+    unsafe = batch[FAIL][..., 0] > 0.5
+    valid = ~batch[f"{RGB}_is_pad"]
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[1, 3] = True  # a second episode starts at frame 3 of window 1
+    with torch.no_grad():
+        post, _ = model.observe(obs, actions, is_first=is_first, sample=False)
+        margin, labels, counts = model.overshoot_margins(post, actions, unsafe, valid, is_first, sample=False)
+    assert margin.shape == labels.shape == counts.shape == (B, T - 1, 3)
+    kl_terms = []  # KL[q_{t+k} || p_{t+k|t}] of the counted entries, from torch.distributions
+    for b in range(B):
+        for t in range(T - 1):
+            start = post.map(lambda x, b=b, t=t: x[b : b + 1, t])
+            for k in range(1, 4):
+                if t + k >= T:
+                    assert not counts[b, t, k - 1]
+                    continue
+                with torch.no_grad():
+                    imagined = model.imagine(start, actions[b : b + 1, t : t + k], sample=False)
+                expected = model.margin(model.features(imagined))[0, -1]
+                torch.testing.assert_close(margin[b, t, k - 1], expected)
+                assert labels[b, t, k - 1] == unsafe[b, t + k]
+                crosses_episode = b == 1 and t < 3 <= t + k
+                assert counts[b, t, k - 1] == (bool(valid[b, t] and valid[b, t + k]) and not crosses_episode)
+                if counts[b, t, k - 1]:
+                    q = torch.distributions.Normal(post.mean[b, t + k], post.std[b, t + k])
+                    p = torch.distributions.Normal(imagined.mean[0, -1], imagined.std[0, -1])
+                    kl_terms.append(torch.distributions.kl_divergence(q, p).sum().clamp_min(model.config.free_nats))
+    assert counts.sum() > 0 and not counts[B - 1, T - 3 :].any()  # the last window's pad frames never count
+    # the loss term, against the hinge on these margins
+    plain = model.loss(obs, actions, batch[FAIL][..., 0], valid, is_first=is_first, sample=False)
+    with_os = plain.metrics["overshoot_loss"]
+    expected = hinge_margin_loss(margin, labels, counts, model.config.margin_delta)
+    torch.testing.assert_close(with_os, expected)
+    model.config.margin_overshoot = 0
+    off = model.loss(obs, actions, batch[FAIL][..., 0], valid, is_first=is_first, sample=False)
+    assert "overshoot_loss" not in off.metrics
+    torch.testing.assert_close(plain.loss - off.loss, 2.0 * 0.5 * expected)
+    # latent overshooting: + kl_overshoot_scale * the mean free-bits KL of the counted entries
+    model.config.margin_overshoot, model.config.kl_overshoot_scale = 3, 0.25
+    with_kl = model.loss(obs, actions, batch[FAIL][..., 0], valid, is_first=is_first, sample=False)
+    torch.testing.assert_close(with_kl.metrics["kl_overshoot"], torch.stack(kl_terms).mean())
+    torch.testing.assert_close(with_kl.loss - plain.loss, 0.25 * torch.stack(kl_terms).mean())
+
+
 def test_free_bits_and_stop_gradients():
     """KL terms are clipped at free_nats; dyn trains only the prior, rep only the posterior side."""
     torch.manual_seed(0)
