@@ -157,7 +157,8 @@ class PipelineStudy:
 
     # Profile fields that only the diagnostics stage reads: changing one reruns the diagnostics (and what reads
     # their files), not the data, the trainings or the closed-loop trials.
-    diagnostics_fields: ClassVar[tuple[str, ...]] = ("probe_seeds", "probe_frame_stride", "rollout_max_windows")
+    diagnostics_fields: ClassVar[tuple[str, ...]] = ("probe_seeds", "probe_frame_stride", "rollout_max_windows",
+                                                     "horizon_starts")
 
     def _params(self, **extra) -> dict[str, Any]:
         """A stage's parameters (its cache key): the profile without :attr:`diagnostics_fields`, seed, device."""
@@ -338,6 +339,18 @@ class WorldModelStudy(PipelineStudy):
     # the open-loop comparisons: MM against RGB (with their disagreements), RGB-MM alone
     ROLLOUT_MODELS: ClassVar[dict[str, tuple[str, ...]]] = {"diagnostics_rollout": ("mm", "rgb"),
                                                             "diagnostics_rollout_rgb_mm": ("rgb_mm",)}
+    # The prediction-horizon part (``diagnose_horizon`` keywords: actions, quantity range, imagined env steps, ...),
+    # for a study whose env can be reset to a recorded state; None: no such part. Its starts come from the
+    # profile's ``horizon_starts``, drawn among the ``evaluation_split`` trajectories.
+    HORIZON: ClassVar[dict[str, Any] | None] = None
+    HORIZON_PART: ClassVar[tuple[str, str, tuple[str, ...]]] = ("horizon", "horizon.json", ("horizon",))
+
+    def diagnostics_part_files(self) -> dict[str, tuple[str, str, tuple[str, ...]]]:
+        """:attr:`DIAGNOSTICS_PARTS`, with the prediction-horizon part when the study has one (:attr:`HORIZON`)."""
+        parts = dict(self.DIAGNOSTICS_PARTS)
+        if self.HORIZON is not None:
+            parts["diagnostics_horizon"] = self.HORIZON_PART
+        return parts
 
     def runs_here(self, stage: str) -> bool:
         # gathering the diagnostics stages' folders takes seconds
@@ -391,13 +404,31 @@ class WorldModelStudy(PipelineStudy):
 
         return run
 
+    def stage_horizon(self, tmp: Path) -> tuple[str, dict]:
+        """Imagined vs true time to failure of the three world models from the same ``evaluation_split`` starts
+        (:func:`~lerobot_safety.diagnostics.horizon.diagnose_horizon` with :attr:`HORIZON`)."""
+        from lerobot_safety.diagnostics.horizon import diagnose_horizon
+        from lerobot_safety.diagnostics.io import fmt
+
+        models = [self._world_model(v) for v in VARIANTS]
+        result = diagnose_horizon(self.path("dataset", "dataset"), models, tmp, **(self.HORIZON or {}),
+                                  starts=self.profile.horizon_starts, seed=self.seed,
+                                  splits_file=str(self.path("dataset", "splits.json")), split=self.evaluation_split,
+                                  device=self.device, progress=self.progress)
+        return "prediction horizon: " + ", ".join(
+            f"{name} median rel. error {fmt(m['median_rel_error'])}, never {fmt(m['never'])}"
+            for name, m in result["models"].items()), {}
+
     def diagnostics_parts(self) -> dict[str, tuple[Callable[[Path], tuple[str, dict]], tuple[str, ...]]]:
-        """Part (see :attr:`DIAGNOSTICS_PARTS`) -> (the function that writes it into a folder, the stages it reads)."""
+        """Part (see :meth:`diagnostics_part_files`) -> (the function that writes it into a folder, the stages it
+        reads)."""
         probe_on = self.probe_stage()
         parts = {"diagnostics_raw": (self.stage_probe(None), (probe_on,))}
         parts |= {f"diagnostics_{v}": (self.stage_probe(v), (probe_on, f"wm_{v}")) for v in VARIANTS}
         parts |= {name: (self.stage_rollout(name), ("dataset", *(f"wm_{v}" for v in models)))
                   for name, models in self.ROLLOUT_MODELS.items()}
+        if self.HORIZON is not None:
+            parts["diagnostics_horizon"] = (self.stage_horizon, ("dataset", *(f"wm_{v}" for v in VARIANTS)))
         return parts
 
     def _write_diagnostics_json(self, tmp: Path) -> tuple[str, dict]:
@@ -405,7 +436,7 @@ class WorldModelStudy(PipelineStudy):
         import json
 
         data: dict[str, Any] = {}
-        for folder, name, where in self.DIAGNOSTICS_PARTS.values():
+        for folder, name, where in self.diagnostics_part_files().values():
             slot = data
             for key in where[:-1]:
                 slot = slot.setdefault(key, {})
@@ -417,7 +448,7 @@ class WorldModelStudy(PipelineStudy):
         """Every part of the diagnostics, one after the other, each into its folder, and ``diagnostics.json``
         (with :attr:`diagnostics_in_stages`: the parts' stage folders gathered instead)."""
         for part, (fn, _) in self.diagnostics_parts().items():
-            folder = tmp / self.DIAGNOSTICS_PARTS[part][0]
+            folder = tmp / self.diagnostics_part_files()[part][0]
             if self.diagnostics_in_stages:
                 shutil.copytree(self.path(part), folder, ignore=shutil.ignore_patterns(MANIFEST))
             else:

@@ -35,6 +35,12 @@ def _study(out: Path, in_stages: bool) -> ThermalUnicycleStudy:
 
             return run
 
+        def stage_horizon(self, tmp):
+            (tmp / "horizon.json").write_text(json.dumps({"starts": self.profile.horizon_starts, **self.HORIZON},
+                                                         default=list))
+            (tmp / "horizon_scatter.png").write_bytes(b"scatter")
+            return "horizon", {}
+
     return Study(out, profile="tiny", device="cpu", progress=False, jobs=2)
 
 
@@ -57,18 +63,21 @@ def test_one_stage_and_stages_of_their_own_write_the_same_diagnostics(tmp_path):
         "observability": {"rgb": {"probe": "rgb"}, "mm": {"probe": "mm"}, "rgb_mm": {"probe": "rgb_mm"}},
         "rollout": {"models": ["mm", "rgb"]},
         "rollout_rgb_mm": {"models": ["rgb_mm"]},
+        "horizon": {"starts": 20, "actions": "demo:goal", "options": {"goal": [0.0, 0.0]},
+                    "quantity_range": [0.6, 0.8], "env_horizon": 240, "history": 3},
     }
     assert set(alone) == {"diagnostics.json", "observability_raw/observability.json", "observability_raw/observability.md",
                           *(f"observability_{v}/observability.{ext}" for v in ("rgb", "mm", "rgb_mm")
                             for ext in ("json", "md")),
                           "rollout/rollout.json", "rollout/strip.png", "rollout_rgb_mm/rollout.json",
-                          "rollout_rgb_mm/strip.png"}
+                          "rollout_rgb_mm/strip.png", "horizon/horizon.json", "horizon/horizon_scatter.png"}
     # one stage reads every input; as stages, each part reads only what it needs
     assert [(s.name, set(s.inputs)) for s in one] == [("diagnostics", set(INPUTS))]
     reads = {s.name: s.inputs for s in many}
     assert reads["diagnostics_raw"] == ("probe_dataset",)
     assert reads["diagnostics_mm"] == ("probe_dataset", "wm_mm")
     assert reads["diagnostics_rollout"] == ("dataset", "wm_mm", "wm_rgb")
+    assert reads["diagnostics_horizon"] == ("dataset", "wm_rgb", "wm_mm", "wm_rgb_mm")
     assert reads["diagnostics"] == tuple(s.name for s in many[:-1])
 
 

@@ -229,7 +229,8 @@ def test_every_stage_of_a_cpu_study_has_a_cost_hint(tmp_path, study):
     assert all(s.cost is None for s in build(tmp_path, profile="tiny", device="cpu", progress=False).graph())
 
 
-@pytest.mark.parametrize("field, value", [("probe_frame_stride", 3), ("probe_seeds", 2), ("rollout_max_windows", 7)])
+@pytest.mark.parametrize("field, value", [("probe_frame_stride", 3), ("probe_seeds", 2), ("rollout_max_windows", 7),
+                                          ("horizon_starts", 9)])
 def test_a_diagnostics_setting_changes_only_the_diagnostics_stage(tmp_path, field, value):
     """Changing a probe / rollout setting of the profile reruns the diagnostics, not the data or the trainings."""
     from lerobot_safety.reproduce.studies.thermal_unicycle.study import ThermalUnicycleStudy
@@ -242,7 +243,7 @@ def test_a_diagnostics_setting_changes_only_the_diagnostics_stage(tmp_path, fiel
 
     before, after = params(), params(**{field: value})
     diagnostics = {"diagnostics", "diagnostics_raw", "diagnostics_rgb", "diagnostics_mm", "diagnostics_rgb_mm",
-                   "diagnostics_rollout", "diagnostics_rollout_rgb_mm"}
+                   "diagnostics_rollout", "diagnostics_rollout_rgb_mm", "diagnostics_horizon"}
     assert set(before) == set(after) and diagnostics <= set(before) and len(before) > 5
     changed = {name for name in before if before[name] != after[name]}
     assert changed == diagnostics
@@ -266,7 +267,7 @@ def test_report_has_every_table_and_consistent_numbers(study):
     out, proc = study
     report = (out / "report.md").read_text()
     for heading in ("Observation signals", "World-model encoders: RGB", "Latent-state and 16-step open-loop",
-                    "Closed loop", "MPS shield: conformal calibration", "Wall time per stage"):
+                    "Prediction horizon", "Closed loop", "MPS shield: conformal calibration", "Wall time per stage"):
         assert heading in report, heading
     assert "(missing:" not in report
     for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report):
@@ -302,7 +303,7 @@ def test_rerun_skips_finished_stages(study):
     skipped = re.findall(r"\[(\w+)\] up to date", proc.stdout)
     assert set(skipped) >= {"dataset", "probe_dataset", "wm_rgb", "wm_mm", "wm_rgb_mm", "hj_rgb", "hj_mm",
                             "hj_rgb_mm", "nominal", "diagnostics_raw", "diagnostics_mm", "diagnostics_rollout",
-                            "diagnostics", "closed_loop", "mps"}
+                            "diagnostics_horizon", "diagnostics", "closed_loop", "mps"}
     after = json.loads((out / "report.json").read_text())
     assert after["results"] == json.loads(before)["results"]
 

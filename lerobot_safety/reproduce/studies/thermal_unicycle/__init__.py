@@ -17,6 +17,9 @@ SECTIONS = (
                   "MM's open-loop F1 above RGB's."),
     ReportSection("Latent-state and 16-step open-loop classification: RGB-MM", "diagnostics/rollout_rgb_mm/rollout.md",
                   "RGB-MM's open-loop prediction approaches MM's."),
+    ReportSection("Prediction horizon: imagined vs true time to failure", "diagnostics/horizon/horizon.md",
+                  "the MM model's imagined time to failure close to the true one (issue 17: within 25% on the median); "
+                  "RGB cannot see the heat."),
     ReportSection("Closed loop: least-restrictive HJ filters from the standard start",
                   "closed_loop/comparison/comparison.md",
                   "RGB-only filter tends to stay in the disk and overheat; RGB+IR filter escapes."),

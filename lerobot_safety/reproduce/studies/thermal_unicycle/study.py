@@ -29,7 +29,7 @@ import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from lerobot_safety.reproduce.base import (
     TINY_HJ_OVERRIDES,
@@ -68,6 +68,8 @@ class Profile:
     # The probe keeps every k-th frame of a trajectory (neighbouring frames carry nearly the same information).
     probe_frame_stride: int = 4
     rollout_max_windows: int = 2000
+    # Held-out safe starts of the prediction-horizon diagnostic (ThermalUnicycleStudy.HORIZON).
+    horizon_starts: int = 200
     demo_episodes: int = 40
     nominal_steps: int = 600
     calibration_alpha: float = 0.12
@@ -86,7 +88,7 @@ PROFILES: dict[str, Profile] = {
     "cpu": Profile(name="cpu"),
     "paper": Profile(
         name="paper", image_size=128, episodes=4000, heldout_fraction=0.2, wm_profile="paper", wm_steps=20000,
-        diagnostics_episodes=0, probe_frame_stride=1,
+        diagnostics_episodes=0, probe_frame_stride=1, horizon_starts=400,
         hj_steps=600000, closed_loop_episodes=100, probe_seeds=10, rollout_max_windows=20000, demo_episodes=500,
         nominal_steps=100000, calibration_episodes=50, heldout_calibration_episodes=100, shield_eval_episodes=100,
         batch_size=10,
@@ -94,7 +96,7 @@ PROFILES: dict[str, Profile] = {
     # A few minutes on 2 cores: used by the test suite to exercise every stage.
     "tiny": Profile(
         name="tiny", image_size=16, episodes=60, heldout_fraction=0.5, wm_steps=40, hj_steps=30,
-        diagnostics_episodes=30, probe_frame_stride=2,
+        diagnostics_episodes=30, probe_frame_stride=2, horizon_starts=20,
         closed_loop_episodes=2, episode_length=40, rollout_max_windows=200, demo_episodes=6, nominal_steps=20,
         calibration_alpha=0.5, calibration_episodes=2, heldout_calibration_episodes=2, shield_eval_episodes=2,
         batch_size=2,
@@ -114,6 +116,11 @@ class ThermalUnicycleStudy(WorldModelStudy):
     evaluation_split = "heldout"
     diagnostics_in_stages = True  # its probes take minutes each (hundreds of trajectories)
     closed_loop_rate = "escape"
+    # Prediction horizon: from held-out states at heat 0.6-0.8 (the heat the closed-loop trials reach before a
+    # filter must act), the MPS nominal's behaviour (drive to the disk's centre and park) for up to 240 env steps,
+    # enough to overheat from anywhere in that range: the true and the imagined env steps until heat > 0.8.
+    HORIZON: ClassVar[dict[str, Any] | None] = {"actions": "demo:goal", "options": {"goal": [0.0, 0.0]},
+                                                "quantity_range": (0.6, 0.8), "env_horizon": 240, "history": 3}
 
     def closed_loop_env(self):
         return self._env_cfg()
