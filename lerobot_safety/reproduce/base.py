@@ -447,8 +447,9 @@ class WorldModelStudy(PipelineStudy):
     def stage_diagnostics(self, tmp: Path) -> tuple[str, dict]:
         """Every part of the diagnostics, one after the other, each into its folder, and ``diagnostics.json``
         (with :attr:`diagnostics_in_stages`: the parts' stage folders gathered instead)."""
+        files = self.diagnostics_part_files()
         for part, (fn, _) in self.diagnostics_parts().items():
-            folder = tmp / self.diagnostics_part_files()[part][0]
+            folder = tmp / files[part][0]
             if self.diagnostics_in_stages:
                 shutil.copytree(self.path(part), folder, ignore=shutil.ignore_patterns(MANIFEST))
             else:

@@ -809,7 +809,7 @@ class RSSM(nn.Module):
                     kl_os = diag_gaussian_kl(posterior.mean[:, target].detach(), posterior.std[:, target].detach(),
                                              imagined.mean, imagined.std).clamp_min(cfg.free_nats)
                     w = os_valid.to(kl_os.dtype)
-                    kl_os = (kl_os * w).sum() / w.sum().clamp_min(1.0)
+                    kl_os = _masked_mean(kl_os, w, w.sum().clamp_min(1.0))
                     total = total + cfg.kl_overshoot_scale * kl_os
                     metrics["kl_overshoot"] = kl_os.detach()
                 os_loss = hinge_margin_loss(os_margin, os_unsafe, os_valid, cfg.margin_delta)
