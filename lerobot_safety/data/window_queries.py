@@ -14,7 +14,8 @@ already formats whole rows per key. It is installed when the plugin package is i
 
 Overlapping windows read each frame several times (a 16-frame window per sample: every frame about 16 times
 per pass over the data), and decoding a PNG into a float tensor is most of a window's cost. So the decoded
-frames of image columns are also kept per reader (one per data-loader worker), up to
+frames of image columns, and the formatted rows of the other columns, are also kept per reader (one per
+data-loader worker), up to
 ``LEROBOT_SAFETY_FRAME_CACHE_MB`` (default :data:`DEFAULT_FRAME_CACHE_MB`; ``0`` turns it off; once full,
 further frames are decoded each time). Frames come from the same formatting transform, fetched through a
 view holding only the image columns, so the tensors are those of the original; the windows handed out are
@@ -46,24 +47,40 @@ class _FrameCache:
         self.others = hf_dataset.select_columns(others) if others else None
         self.frames: dict[tuple[str, int], torch.Tensor] = {}
         self.budget, self.used = budget_bytes, 0
+        # The other columns' formatted rows (states, actions, labels, indices), kept like the frames: formatting
+        # a few small columns through the transform costs as much per row as a cached frame saves.
+        self.other_rows: dict[int, dict[str, Any]] = {}
+        self.other_used = 0
+
+    def _others(self, relative: list[int]) -> dict[str, list]:
+        missing = sorted({i for i in relative if i not in self.other_rows})
+        fetched = self.others[missing] if missing else {}
+        decoded = {i: {k: column[j] for k, column in fetched.items()} for j, i in enumerate(missing)}
+        for i, row in decoded.items():
+            size = sum(v.element_size() * v.nelement() if isinstance(v, torch.Tensor) else 64 for v in row.values())
+            if self.used + self.other_used + size <= self.budget:
+                self.other_rows[i] = row
+                self.other_used += size
+        picked = [self.other_rows[i] if i in self.other_rows else decoded[i] for i in relative]
+        return {k: [row[k] for row in picked] for k in self.others.column_names}
 
     def rows(self, relative: list[int], keys: list[str]) -> dict[str, list[torch.Tensor]]:
         image_keys = [k for k in keys if k in self.images.column_names]
         rows: dict[str, list] = {}
         other_keys = [k for k in keys if k not in image_keys]
-        if other_keys:
-            rows.update(self.others[relative])
-        if image_keys:
+        if image_keys:  # frames first: within a tight budget they save the most
             missing = sorted({i for i in relative for k in image_keys if (k, i) not in self.frames})
             fetched = self.images[missing] if missing else {}
             decoded = {(k, i): fetched[k][j] for k in image_keys for j, i in enumerate(missing)}
             for (k, i), frame in decoded.items():
                 size = frame.element_size() * frame.nelement()
-                if (k, i) not in self.frames and self.used + size <= self.budget:
+                if (k, i) not in self.frames and self.used + self.other_used + size <= self.budget:
                     self.frames[(k, i)] = frame
                     self.used += size
             for k in image_keys:
                 rows[k] = [self.frames[(k, i)] if (k, i) in self.frames else decoded[(k, i)] for i in relative]
+        if other_keys:
+            rows.update(self._others(relative))
         return rows
 
 

@@ -264,9 +264,26 @@ def test_frame_cache_decodes_each_frame_once_within_its_budget(tiny_unicycle_dat
     for a, b, c in zip(cached, tight, plain, strict=True):
         for k in keys:
             assert torch.equal(a[k], c[k]) and torch.equal(b[k], c[k]), k
+    # the other columns' rows are kept too: every frame's once, and a second pass fetches none of them
+    assert sorted(cache.other_rows) == list(range(n)) and cache.other_used > 0
+    fetched_rows = []
+
+    class CountingRows:
+        column_names = cache.others.column_names
+
+        def __getitem__(self, rows, real=cache.others):
+            fetched_rows.extend(rows)
+            return real[rows]
+
+    cache.others = CountingRows()
+    again = [ds[i] for i in range(n)]
+    assert fetched_rows == []
     # the handed-out windows are copies: changing one leaves the cache (and the next window) intact
     cached[0]["observation.images.rgb"].zero_()
+    again[0]["observation.state"].zero_()
     assert torch.equal(ds[0]["observation.images.rgb"], plain[0]["observation.images.rgb"])
+    assert torch.equal(ds[0]["observation.state"], plain[0]["observation.state"])
+    assert not torch.equal(plain[0]["observation.state"], torch.zeros_like(plain[0]["observation.state"]))
     monkeypatch.setenv(window_queries.CACHE_SWITCH, "64")
     ds.reader.hf_dataset = ds.reader._load_hf_dataset()
     assert torch.equal(ds[1]["observation.images.ir"], plain[1]["observation.images.ir"])
