@@ -286,28 +286,25 @@ def test_stock_lerobot_eval_runs_the_hj_filter(trained, tmp_path):
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 2
 
 
-@pytest.mark.parametrize("hj_source", ["exported_file", "folder"])
-def test_stock_lerobot_eval_runs_a_least_restrictive_shield(trained, tmp_path, hj_source):
+def test_stock_lerobot_eval_runs_a_least_restrictive_shield(trained, tmp_path):
+    """The shield takes the HJ networks from the exported file or from the hj_filter folder (the same weights
+    either way), and the stock lerobot-eval runs it."""
     from lerobot_safety.policies.safety_shield.configuration_safety_shield import SafetyShieldConfig
     from lerobot_safety.policies.safety_shield.modeling_safety_shield import SafetyShieldPolicy
 
     folder = trained["folder"]
     nominal = save_with_processors(UnicycleDemonstratorConfig(mode="goal", goal=[0.0, 0.0], device="cpu"),
                                    trained["dataset"], tmp_path / "park_on_plate")
-    if hj_source == "exported_file":
-        kw = {"hj_path": str(folder / "hj.safetensors"), "world_model_path": str(folder / "world_model")}
-    else:
-        kw = {"hj_path": str(folder), "world_model_path": str(folder / "world_model")}
-    cfg = SafetyShieldConfig(mode="least_restrictive", nominal_path=str(nominal), device="cpu", q_eps=0.0, **kw)
-    try:
-        shield = SafetyShieldPolicy(cfg)
-    except Exception as err:  # noqa: BLE001
-        if hj_source == "folder":
-            pytest.skip(f"safety_shield's hj_path does not take an hj_filter folder yet ({type(err).__name__}: "
-                        f"{str(err)[:120]}); it takes <folder>/hj.safetensors with world_model_path=<folder>/world_model")
-        raise
+    sources = {"exported_file": str(folder / "hj.safetensors"), "folder": str(folder)}
+    shields = {name: SafetyShieldPolicy(SafetyShieldConfig(
+        mode="least_restrictive", nominal_path=str(nominal), device="cpu", q_eps=0.0, hj_path=hj_path,
+        world_model_path=str(folder / "world_model"))) for name, hj_path in sources.items()}
+    weights = {name: shield.hj.networks.state_dict() for name, shield in shields.items()}
+    assert weights["exported_file"].keys() == weights["folder"].keys()
+    for key, value in weights["folder"].items():
+        assert torch.equal(value, weights["exported_file"][key]), key
     shield_dir = tmp_path / "shield"
-    shield.save_pretrained(shield_dir)
+    shields["folder"].save_pretrained(shield_dir)
     proc = _lerobot_eval(shield_dir, tmp_path / "eval", tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 2
