@@ -37,14 +37,20 @@ DEFAULT_FRAME_CACHE_MB = 1024
 _CACHE_ATTR = "_lerobot_safety_frame_cache"
 
 
+def _nbytes(value: Any) -> int:
+    """Bytes a cached value holds: a tensor's data, or a nominal 64 for anything else (ints, strings)."""
+    return value.element_size() * value.nelement() if isinstance(value, torch.Tensor) else 64
+
+
 class _FrameCache:
     """Decoded frames of one HF dataset's image columns, within a byte budget."""
 
     def __init__(self, hf_dataset: Any, image_columns: list[str], budget_bytes: int):
         self.hf_dataset = hf_dataset  # (identity: a reloaded dataset gets a new cache)
+        self.image_columns = list(image_columns)
         self.images = hf_dataset.select_columns(image_columns)
-        others = [c for c in hf_dataset.column_names if c not in image_columns]
-        self.others = hf_dataset.select_columns(others) if others else None
+        self.other_columns = [c for c in hf_dataset.column_names if c not in image_columns]
+        self.others = hf_dataset.select_columns(self.other_columns) if self.other_columns else None
         self.frames: dict[tuple[str, int], torch.Tensor] = {}
         self.budget, self.used = budget_bytes, 0
         # The other columns' formatted rows (states, actions, labels, indices), kept like the frames: formatting
@@ -52,20 +58,24 @@ class _FrameCache:
         self.other_rows: dict[int, dict[str, Any]] = {}
         self.other_used = 0
 
+    def _fits(self, size: int) -> bool:
+        """Whether ``size`` more bytes fit the budget that the frames and the rows share."""
+        return self.used + self.other_used + size <= self.budget
+
     def _others(self, relative: list[int]) -> dict[str, list]:
         missing = sorted({i for i in relative if i not in self.other_rows})
         fetched = self.others[missing] if missing else {}
         decoded = {i: {k: column[j] for k, column in fetched.items()} for j, i in enumerate(missing)}
         for i, row in decoded.items():
-            size = sum(v.element_size() * v.nelement() if isinstance(v, torch.Tensor) else 64 for v in row.values())
-            if self.used + self.other_used + size <= self.budget:
+            size = sum(_nbytes(v) for v in row.values())
+            if self._fits(size):
                 self.other_rows[i] = row
                 self.other_used += size
         picked = [self.other_rows[i] if i in self.other_rows else decoded[i] for i in relative]
-        return {k: [row[k] for row in picked] for k in self.others.column_names}
+        return {k: [row[k] for row in picked] for k in self.other_columns}
 
     def rows(self, relative: list[int], keys: list[str]) -> dict[str, list[torch.Tensor]]:
-        image_keys = [k for k in keys if k in self.images.column_names]
+        image_keys = [k for k in keys if k in self.image_columns]
         rows: dict[str, list] = {}
         other_keys = [k for k in keys if k not in image_keys]
         if image_keys:  # frames first: within a tight budget they save the most
@@ -73,8 +83,8 @@ class _FrameCache:
             fetched = self.images[missing] if missing else {}
             decoded = {(k, i): fetched[k][j] for k in image_keys for j, i in enumerate(missing)}
             for (k, i), frame in decoded.items():
-                size = frame.element_size() * frame.nelement()
-                if (k, i) not in self.frames and self.used + self.other_used + size <= self.budget:
+                size = _nbytes(frame)
+                if (k, i) not in self.frames and self._fits(size):
                     self.frames[(k, i)] = frame
                     self.used += size
             for k in image_keys:
