@@ -117,6 +117,10 @@ class RSSMHyperParams:
     # configs use "group", which keeps the IR brightness of the small vehicle and learned the heat cue much
     # faster in our runs; "channel" stays the default so that older configs keep their meaning.
     cnn_norm: str = "channel"
+    # Append each image input's per-channel maximum and mean (of the normalised image) to its embedding: the
+    # CNN's norms make its features nearly invariant to the absolute brightness of a small object (a hot
+    # vehicle in IR), which these two global statistics carry directly. See ImageEncoder.
+    cnn_intensity_skip: bool = False
     mlp_layers: int = 5
     mlp_units: int = 512
     # latent dynamics
@@ -345,12 +349,18 @@ class ImageNormalizer(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """DreamerV3 CNN (stride-2 conv k4, channel LN, SiLU) flattened into an MLP: ``[N, C, H, W] -> [N, E]``."""
+    """DreamerV3 CNN (stride-2 conv k4, channel LN, SiLU) flattened into an MLP: ``[N, C, H, W] -> [N, E]``.
+
+    ``intensity_skip``: the embedding is ``concat(MLP(CNN(x)), max_hw x, mean_hw x)`` (per channel of the
+    normalised input ``x``): ``2 C`` more features than without it.
+    """
 
     def __init__(self, shape: tuple[int, int, int], depth: int, multipliers: Sequence[int], mlp_layers: int,
-                 mlp_units: int, norm: str = "channel"):
+                 mlp_units: int, norm: str = "channel", intensity_skip: bool = False):
         super().__init__()
         c, h, w = shape
+        self.intensity_skip = bool(intensity_skip)
+        skip = 2 * c if self.intensity_skip else 0
         layers: list[nn.Module] = []
         for mult in multipliers:
             layers += [nn.Conv2d(c, depth * mult, 4, stride=2, padding=1, bias=False),
@@ -359,11 +369,15 @@ class ImageEncoder(nn.Module):
         self.cnn = nn.Sequential(*layers)
         stride = 2 ** len(multipliers)
         self.mlp, self.out_dim = _mlp(c * (h // stride) * (w // stride), mlp_layers, mlp_units)
+        self.out_dim += skip
 
     def forward(self, x: Tensor) -> Tensor:
-        x = self.cnn(x)
+        y = self.cnn(x)
         # Flatten in NHWC order: a free view for channels-last maps (the Linear learns the order).
-        return self.mlp(x.permute(0, 2, 3, 1).flatten(1))
+        y = self.mlp(y.permute(0, 2, 3, 1).flatten(1))
+        if self.intensity_skip:
+            y = torch.cat([y, x.amax((2, 3)), x.mean((2, 3))], -1)
+        return y
 
 
 class ImageDecoder(nn.Module):
@@ -445,7 +459,7 @@ class RSSM(nn.Module):
         for m in cfg.input_modalities:
             if m in cfg.image_shapes:
                 self.encoders[m] = ImageEncoder(cfg.image_shapes[m], cfg.cnn_depth, cfg.cnn_multipliers,
-                                                cfg.mlp_layers, cfg.mlp_units, cfg.cnn_norm)
+                                                cfg.mlp_layers, cfg.mlp_units, cfg.cnn_norm, cfg.cnn_intensity_skip)
             else:
                 self.encoders[m] = _mlp(cfg.vector_dims[m], max(cfg.mlp_layers, 1), cfg.mlp_units)[0]
         self.embed_dim = sum(self._encoder_out_dim(m) for m in cfg.input_modalities)

@@ -98,7 +98,7 @@ def tiny_rssm(**overrides) -> RSSM:
     "variant,overrides",
     [("rgb", {}), ("mm", {}), ("rgb_mm", {}),
      ("rgb_mm", {"use_state": True, "reconstruction_targets": ["rgb", "ir", "state"]}),
-     ("mm", {"margin_input": "stoch"})],
+     ("mm", {"margin_input": "stoch"}), ("mm", {"cnn_intensity_skip": True})],
 )
 def test_one_training_step_changes_every_parameter(variant, overrides):
     torch.manual_seed(0)
@@ -137,6 +137,31 @@ def test_stoch_margin_input_reads_only_the_stochastic_state():
     assert not torch.allclose(model.margin(feat), model.margin(other))
     with pytest.raises(ValueError, match="margin_input"):
         tiny_rssm(margin_input="deter")
+
+
+def test_intensity_skip_appends_each_channels_max_and_mean_of_the_normalised_image():
+    torch.manual_seed(0)
+    model = tiny_rssm(input_modalities=("rgb", "ir"), cnn_intensity_skip=True).eval()
+    plain = tiny_rssm(input_modalities=("rgb", "ir")).eval()
+    assert model.embed_dim == plain.embed_dim + 2 * (3 + 3)  # max and mean of 3 channels, per modality
+    model.set_image_normalization("ir", [0.2, 0.2, 0.2], [0.5, 0.5, 0.5])
+    ir = torch.full((2, 3, SIZE, SIZE), 0.1)
+    ir[0, :, 3, 4] = 0.9  # one hot pixel in the first frame; the second frame stays uniform
+    with torch.no_grad():
+        emb = model.encode_modality("ir", ir)
+    assert emb.shape == (2, 16 + 6)
+    # by hand: normalised background (0.1 - 0.2) / 0.5 = -0.2, hot pixel (0.9 - 0.2) / 0.5 = 1.4
+    n = SIZE * SIZE
+    expected = torch.tensor([[1.4] * 3 + [(-0.2 * (n - 1) + 1.4) / n] * 3, [-0.2] * 3 + [-0.2] * 3])
+    torch.testing.assert_close(emb[:, 16:], expected)
+    # the skip reaches the posterior: a brighter hot pixel moves the posterior mean
+    obs = {"rgb": torch.rand(1, 1, 3, SIZE, SIZE), "ir": ir[:1, None]}
+    brighter = {"rgb": obs["rgb"], "ir": ir[:1, None].clone()}
+    brighter["ir"][..., 3, 4] = 1.0
+    with torch.no_grad():
+        a = model.observe(obs, torch.zeros(1, 1, 2), sample=False)[0].mean
+        b = model.observe(brighter, torch.zeros(1, 1, 2), sample=False)[0].mean
+    assert not torch.allclose(a, b)
 
 
 def test_losses_match_independent_formulas():
