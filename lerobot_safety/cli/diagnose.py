@@ -163,8 +163,9 @@ def add_parsers(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
                      help="world-model checkpoint folder (repeatable: models are compared on the same starts)")
     hor.add_argument("--env", default=None, help="registered env of the dataset (default: by its robot_type)")
     hor.add_argument("--actions", default="zero",
-                     help="'zero' (the all-zero env action) or 'demo:NAME' (the env's demonstrator NAME, run in "
-                          "the true env; the model imagines its recorded actions), e.g. demo:stay, demo:goal")
+                     help="'zero' (the all-zero env action), 'constant:A1,A2,...' (one env action at every step, "
+                          "e.g. constant:0,2) or 'demo:NAME' (the env's demonstrator NAME, run in the true env; "
+                          "the model imagines its recorded actions), e.g. demo:stay, demo:goal")
     hor.add_argument("--option", action="append", default=None, metavar="KEY=VALUE",
                      help="demonstrator option, JSON value (repeatable), e.g. goal=[1.0,0.0]")
     hor.add_argument("--history", type=int, default=3, help="filtered world-model steps before each start")

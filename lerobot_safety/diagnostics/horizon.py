@@ -11,7 +11,8 @@ For held-out dataset states and one fixed action sequence per state, two times t
   and run the same env actions until the env's safety quantity crosses its threshold (``EnvSpec.safety``).
 
 Action sequences (:data:`ACTION_SOURCES`): ``"zero"`` is the all-zero env action at every step;
-``"demo:<name>"`` drives the env's demonstrator ``<name>`` (``EnvSpec.demonstrators``, with options) closed
+``"constant:<a1>,<a2>,..."`` one env action (env units, within the env's action space) at every step, e.g.
+``constant:0,-2`` (brake) or ``constant:1.1,0`` (turn) in the Thermal Unicycle; ``"demo:<name>"`` drives the env's demonstrator ``<name>`` (``EnvSpec.demonstrators``, with options) closed
 loop in the true env from the state and records its actions, which the world model then imagines open loop.
 
 Metrics per model (:func:`horizon_metrics`), over the starts whose truth crosses within the model's imagined
@@ -52,10 +53,10 @@ from lerobot_safety.world_models.base import subsample_actions, wm_frame_offsets
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ACTION_SOURCES", "TrueRollouts", "default_reset_options", "diagnose_horizon", "env_spec_of",
+__all__ = ["ACTION_SOURCES", "TrueRollouts", "constant_action", "default_reset_options", "diagnose_horizon", "env_spec_of",
            "horizon_markdown", "horizon_metrics", "imagined_steps_to_failure", "true_rollouts"]
 
-ACTION_SOURCES = ("zero", "demo:<name>")
+ACTION_SOURCES = ("zero", "constant:<a1>,<a2>,...", "demo:<name>")
 
 
 def default_reset_options(state: np.ndarray | None, env_state: np.ndarray | None) -> dict[str, Any]:
@@ -85,10 +86,27 @@ def env_spec_of(dataset_meta: Any, env: str | None = None):
     return found[0]
 
 
-def _policy(spec: Any, source: str, seed: int, options: Mapping[str, Any]) -> Callable[[Any, Any], np.ndarray]:
+def constant_action(spec: Any, source: str) -> np.ndarray:
+    """The env action of a ``"zero"`` or ``"constant:<a1>,<a2>,..."`` source (one finite value per action)."""
+    n_act = len(spec.action_names)
     if source == "zero":
-        zero = np.zeros(len(spec.action_names), dtype=np.float32)
-        return lambda obs, info: zero
+        return np.zeros(n_act, dtype=np.float32)
+    text = source.removeprefix("constant:")
+    try:
+        action = np.array([float(v) for v in text.split(",")], dtype=np.float32)
+    except ValueError:
+        raise ValueError(f"action source {source!r}: give one number per action {tuple(spec.action_names)}, "
+                         f"comma-separated, e.g. constant:{','.join(['0'] * n_act)}") from None
+    if action.shape != (n_act,) or not np.isfinite(action).all():
+        raise ValueError(f"action source {source!r} gives {len(action)} value(s); the env's actions are "
+                         f"{tuple(spec.action_names)}: give {n_act} finite numbers")
+    return action
+
+
+def _policy(spec: Any, source: str, seed: int, options: Mapping[str, Any]) -> Callable[[Any, Any], np.ndarray]:
+    if source == "zero" or source.startswith("constant:"):
+        action = constant_action(spec, source)
+        return lambda obs, info: action
     if source.startswith("demo:"):
         return spec.demonstrator(source.removeprefix("demo:"), seed, **dict(options))
     raise ValueError(f"unknown action source {source!r}; choose one of {ACTION_SOURCES}")
@@ -123,6 +141,12 @@ def true_rollouts(spec: Any, frames: SafetyFrames, rows: Sequence[int], source: 
     quantity_col = list(spec.env_state_names).index(spec.safety.quantity)
     env = spec.make_env(image_size, env_steps)
     n_act = len(spec.action_names)
+    if source.startswith("constant:"):  # the env would clip it, and the world models would imagine another action
+        action, space = constant_action(spec, source), env.action_space
+        if not space.contains(action.astype(space.dtype)):
+            env.close()
+            raise ValueError(f"action source {source!r} lies outside the env's action space "
+                             f"[{space.low.tolist()}, {space.high.tolist()}] ({tuple(spec.action_names)})")
     steps = np.full(len(rows), -1, dtype=np.int64)
     run = np.zeros(len(rows), dtype=np.int64)
     actions = np.zeros((len(rows), env_steps, n_act), dtype=np.float32)

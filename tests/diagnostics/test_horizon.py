@@ -6,7 +6,9 @@
   ``floor((0.8 - z) / rate) + 1`` steps) at frame_skip 2;
 * the truth: the Thermal Unicycle parked inside the hot disk heats by ``alpha dt = 0.0015`` per env step, so
   from heat ``h`` it exceeds 0.8 after ``floor((0.8 - h) / 0.0015) + 1`` steps; on a recorded dataset, the
-  env's pure dynamics (``dynamics_step``) iterated from each recorded state.
+  env's pure dynamics (``dynamics_step``) iterated from each recorded state; under full acceleration from rest
+  at the disk's centre (``constant:0,2``), the speed after ``n`` steps is ``0.1 n`` (up to 1) and the position
+  the sum of the earlier speeds times ``dt``, worked out in the test.
 """
 
 from __future__ import annotations
@@ -106,6 +108,28 @@ def test_true_rollouts_of_a_parked_vehicle_by_hand():
     with pytest.raises(ValueError, match="reset_options do not restore"):  # a state layout the env misreads
         true_rollouts(spec, parked_frames(heats), [0], "zero", 5, progress=False,
                       reset_options=lambda state, env_state: default_reset_options(state, env_state * 0.5))
+
+
+def test_true_rollouts_under_a_constant_action_by_hand():
+    spec = get_env("thermal_unicycle")
+    frames = parked_frames([0.79, 0.70])  # at rest at the centre, heading +x
+    truth = true_rollouts(spec, frames, [0, 1], "constant:0,2", 100, progress=False)
+    assert (truth.actions == np.array([0.0, 2.0], np.float32)).all()
+    # x_n = dt * (v_0 + ... + v_{n-1}) with v_i = min(0.1 i, 1): x_7 = 0.05 * 2.1 = 0.105, still inside, so from
+    # heat 0.79 the heat passes 0.8 after 7 steps (0.79 + 7 * 0.0015 = 0.8005)
+    x = np.cumsum([0.0] + [0.05 * min(0.1 * i, 1.0) for i in range(100)])
+    assert math.isclose(x[7], 0.105) and truth.steps_to_failure[0] == 7
+    # from 0.70: inside (x < 0.5) for the steps from x_0 .. x_15, so the heat peaks at 0.70 + 16 * 0.0015 = 0.724;
+    # the env ends the episode at the first x beyond the square's edge (|x| > 1): x_26 = 1.025
+    assert x[15] < 0.5 <= x[16] and int(np.argmax(x > 1.0)) == 26
+    assert truth.steps_to_failure[1] == -1 and truth.steps_run[1] == 26
+    for bad, match in (("constant:0", "gives 1 value"), ("constant:0,fast", "one number per action"),
+                       ("constant:0,nan", "2 finite numbers"), ("constant:0,3", "outside the env's action space")):
+        with pytest.raises(ValueError, match=match):
+            true_rollouts(spec, frames, [0], bad, 5, progress=False)
+    zero = true_rollouts(spec, frames, [0, 1], "constant:0,0", 30, progress=False)
+    same = true_rollouts(spec, frames, [0, 1], "zero", 30, progress=False)
+    assert zero.steps_to_failure.tolist() == same.steps_to_failure.tolist() == [7, -1]
 
 
 def run_cli(argv: list[str]) -> int:
