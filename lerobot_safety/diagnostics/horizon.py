@@ -12,8 +12,9 @@ For held-out dataset states and one fixed action sequence per state, two times t
 
 Action sequences (:data:`ACTION_SOURCES`): ``"zero"`` is the all-zero env action at every step;
 ``"constant:<a1>,<a2>,..."`` one env action (env units, within the env's action space) at every step, e.g.
-``constant:0,-2`` (brake) or ``constant:1.1,0`` (turn) in the Thermal Unicycle; ``"demo:<name>"`` drives the env's demonstrator ``<name>`` (``EnvSpec.demonstrators``, with options) closed
-loop in the true env from the state and records its actions, which the world model then imagines open loop.
+``constant:0,-2`` (brake) or ``constant:1.1,0`` (turn) in the Thermal Unicycle; ``"demo:<name>"`` drives the
+env's demonstrator ``<name>`` (``EnvSpec.demonstrators``, with options) closed loop in the true env from the
+state and records its actions, which the world model then imagines open loop.
 
 Metrics per model (:func:`horizon_metrics`), over the starts whose truth crosses within the model's imagined
 span (``crossing``): the median signed and absolute relative error ``(T_pred - T_true) / T_true`` of the
@@ -53,8 +54,8 @@ from lerobot_safety.world_models.base import subsample_actions, wm_frame_offsets
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ACTION_SOURCES", "TrueRollouts", "constant_action", "default_reset_options", "diagnose_horizon", "env_spec_of",
-           "horizon_markdown", "horizon_metrics", "imagined_steps_to_failure", "true_rollouts"]
+__all__ = ["ACTION_SOURCES", "TrueRollouts", "constant_action", "default_reset_options", "diagnose_horizon",
+           "env_spec_of", "horizon_markdown", "horizon_metrics", "imagined_steps_to_failure", "true_rollouts"]
 
 ACTION_SOURCES = ("zero", "constant:<a1>,<a2>,...", "demo:<name>")
 
