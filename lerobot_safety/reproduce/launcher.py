@@ -76,8 +76,8 @@ def env_mismatch(env: Mapping[str, str], served: Mapping[str, str], set_by_impor
 def stage_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     """The environment of a stage's processes (a worker, a ``lerobot-train``): the caller's, offline (nothing may
     download at run time), no wandb, and torch limited to half the cores unless the user set ``OMP_NUM_THREADS``
-    (torch's default of every core, with a data-loader worker beside it, oversubscribes small machines: measured
-    2x slower updates on 2 cores)."""
+    (torch's default of every core, with a data-loader worker beside it, oversubscribes small machines; the
+    README's "Design notes" give the measurement)."""
     env = dict(os.environ if environ is None else environ)
     env.update({"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"})
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) // 2)))

@@ -90,9 +90,8 @@ CNN_NORMS = ("channel", "group")
 # Inputs of the margin head l: "features" = f_t = concat(h_t, z_t), or "stoch" = z_t alone. The current
 # observation enters the latent only through z_t (h_t is computed before o_t is seen), and z_t still
 # depends on the history through the posterior / prior nets that read h_t. Reading z_t alone makes the
-# hinge gradient reach the encoders without competing with 128-512 deterministic dimensions. Measured on
-# the 32 px CPU profile (MM, same data and seed, training batches): balanced margin-sign accuracy 0.87
-# after 300 steps with "stoch", 0.80 with "features" (which plateaus near 0.83 by 700 steps).
+# hinge gradient reach the encoders without competing with 128-512 deterministic dimensions. The README's
+# "Design notes" give what each choice measured.
 MARGIN_INPUTS = ("features", "stoch")
 """Norm after every (transposed) convolution: ``channel`` = DreamerV3's LayerNorm over the channels of each
 pixel (the default), ``group`` = GroupNorm with one group (LayerNorm over C, H, W of each map; used by the

@@ -69,8 +69,7 @@ class ThermalUnicycleParams:
     vehicle_radius: float = 0.08  # rendering only
     # Rendering only: the vehicle is drawn at least this many pixels in radius, so that it stays a
     # learnable blob at the CPU profiles' 32 px (0.08 world units are 1.3 px there, 5 px at 128 px).
-    # Measured on 32 px data (RSSM MM cpu config, 2 seeds): with 2 px the margin head stayed at chance
-    # for 300-1000 steps; with 3 px it reached balanced sign accuracy 0.94 within 250 steps.
+    # The README's "Design notes" give the measurement behind the 3 px.
     min_vehicle_radius_px: float = 3.0
     closed_loop_start_radius: float = 0.2
     closed_loop_heat_range: tuple[float, float] = (0.55, 0.70)

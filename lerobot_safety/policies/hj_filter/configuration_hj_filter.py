@@ -19,8 +19,8 @@ segment with the frozen world model and imagines from its final posterior (see
 replayed transitions per gradient step.
 
 On a small CPU run ``lerobot-train`` with ``OMP_NUM_THREADS=1``: the networks and the imagination batch are
-small, and torch's default intra-op threads oversubscribe a shared 2-core machine (measured 10-30x
-slower per step). The CPU profiles use 8 segments x 32 rollouts = 256 imagined rollouts per step
+small, and torch's default intra-op threads oversubscribe a shared 2-core machine (the README's
+"Design notes" give the measurement). The CPU profiles use 8 segments x 32 rollouts = 256 imagined rollouts per step
 (dataset loading of 5-frame image segments, not imagination, dominates the step time on CPU).
 
 Normalisation: the preprocessor is the world model's own saved preprocessor (state/action standardised
