@@ -16,6 +16,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
             image_size=args.image_size, max_steps=args.max_steps, policy=args.policy,
             options=parse_options(args.option or []),
             overwrite=args.overwrite, resume=args.resume, use_videos=args.video, workers=args.workers,
+            terminal=args.terminal,
         )
     except KeyboardInterrupt:
         print(f"interrupted: {args.root} holds the episodes completed so far", file=sys.stderr)
@@ -77,6 +78,9 @@ def add_parsers(sub) -> None:
     group.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
     group.add_argument("--resume", action="store_true", help="append episodes until --episodes are recorded")
     rec.add_argument("--video", action="store_true", help="store images as videos (default: lossless PNG frames)")
+    rec.add_argument("--terminal", action="store_true",
+                     help="also record observation.terminal: 1 on the last frame of an episode the env terminated "
+                          "(left its valid state space; not the time limit), the labels of a continuation head")
     rec.add_argument("--workers", type=int, default=0,
                      help="processes simulating episodes in parallel (same data whatever the number; 1: this "
                           "process only; default 0: one per CPU core)")

@@ -35,7 +35,7 @@ def episode_seed(seed: int, episode_index: int) -> int:
 
 RECORDING_FILE = "meta/safety_recording.json"
 # What makes the episodes of a recording: a resume must use exactly these (the episode count may grow).
-RECORDING_SETTINGS = ("env", "seed", "image_size", "max_steps", "policy", "options", "use_videos")
+RECORDING_SETTINGS = ("env", "seed", "image_size", "max_steps", "policy", "options", "use_videos", "terminal")
 
 
 def check_resume_settings(root: Path, settings: dict) -> None:
@@ -44,8 +44,8 @@ def check_resume_settings(root: Path, settings: dict) -> None:
     if not path.is_file():
         raise ValueError(f"cannot resume {root}: {path} is missing, so its recording settings are unknown")
     stored = json.loads(path.read_text())
-    differ = [f"{k}: recorded with {stored.get(k)!r}, asked for {settings[k]!r}" for k in RECORDING_SETTINGS
-              if _json_value(stored.get(k)) != _json_value(settings[k])]
+    differ = [f"{k}: recorded with {stored.get(k)!r}, asked for {settings.get(k)!r}" for k in RECORDING_SETTINGS
+              if _json_value(stored.get(k)) != _json_value(settings.get(k))]
     if differ:
         raise ValueError(f"cannot resume {root} with other settings than it was recorded with ({'; '.join(differ)}); "
                          "resume with the recorded settings, or record into a new --root")
@@ -71,6 +71,7 @@ def record_dataset(
     progress: bool = True,
     after_episode: Callable[[int], None] | None = None,
     workers: int | None = 1,
+    terminal: bool = False,
 ) -> Path:
     """Record ``episodes`` episodes of a registered env (with ``resume``: until the dataset holds that many).
 
@@ -84,6 +85,10 @@ def record_dataset(
     ``workers > 1`` simulates episodes in that many ``spawn``-ed processes (each builds the env once) while this
     process writes them strictly in episode order, so the dataset is the same whatever the worker count;
     ``None`` or ``0``: :func:`default_workers`. ``1`` records in this process.
+
+    ``terminal`` also records ``observation.terminal`` (which episodes the env ended by leaving its valid state
+    space, rather than the time limit): the labels of a world model's continuation head. A resumed recording
+    keeps the choice it was started with.
     """
     spec = get_env(env)
     policy = policy or spec.default_demonstrator
@@ -104,6 +109,8 @@ def record_dataset(
     repo_id = repo_id or f"local/{root.name}"
     settings = {"env": env, "seed": seed, "image_size": image_size, "max_steps": max_steps, "policy": policy,
                 "options": options, "use_videos": use_videos}
+    if terminal:  # (absent from recordings without it, which keep their settings file as before)
+        settings["terminal"] = True
     if resume and (root / "meta" / "info.json").is_file():  # (anything else: the writer says what is wrong)
         check_resume_settings(root, settings)
     workers = default_workers() if not workers else workers
@@ -119,6 +126,11 @@ def record_dataset(
         if writer.image_shapes.get(spec.modalities[0], (None,))[0] != image_size:
             writer.close()
             raise ValueError(f"cannot resume {root}: it stores images of shape {writer.image_shapes}")
+        if writer.records_terminal != terminal:
+            writer.close()
+            raise ValueError(f"cannot resume {root}: it was recorded {'with' if writer.records_terminal else 'without'} "
+                             f"observation.terminal; resume {'with' if writer.records_terminal else 'without'} "
+                             "terminal (--terminal)")
     else:
         writer = SafetyDatasetWriter.create(
             root=root,
@@ -131,6 +143,7 @@ def record_dataset(
             robot_type=spec.robot_type,
             use_videos=use_videos,
             overwrite=overwrite,
+            terminal=terminal,
         )
         durability.write_json_atomically(root / RECORDING_FILE, {**settings, "episodes": episodes, "complete": False})
     with writer:
@@ -158,7 +171,8 @@ def default_workers() -> int:
 
 
 def simulate_episode(spec, gym_env, policy: str, options: dict, seed: int, episode_index: int) -> dict:
-    """One whole episode of ``gym_env`` driven by the env's demonstrator: the frames, ready for the writer."""
+    """One whole episode of ``gym_env`` driven by the env's demonstrator: the frames, ready for the writer
+    (each with ``terminal``: whether the env terminated the episode after it, not a time limit)."""
     ep_seed = episode_seed(seed, episode_index)
     controller = spec.demonstrator(policy, ep_seed + 1, **options)
     obs, info = gym_env.reset(seed=ep_seed)
@@ -174,6 +188,7 @@ def simulate_episode(spec, gym_env, policy: str, options: dict, seed: int, episo
             "task": gym_env.task,
         })
         obs, _, terminated, truncated, info = gym_env.step(action)
+        frames[-1]["terminal"] = bool(terminated)
         done = terminated or truncated
     return {"index": episode_index, "frames": frames}
 
@@ -184,6 +199,8 @@ def _write_episodes(writer: SafetyDatasetWriter, recorded: Iterable[dict], start
         if episode["index"] != expected:  # (cannot happen: the pool yields in order; the data would be wrong)
             raise RuntimeError(f"episode {episode['index']} arrived where episode {expected} belongs")
         for frame in episode["frames"]:
+            if not writer.records_terminal:
+                frame = {k: v for k, v in frame.items() if k != "terminal"}
             writer.add_frame(**frame)
         writer.save_episode()
         bar.update(1)

@@ -14,6 +14,11 @@ key                                 dtype      meaning
                                                evaluation and diagnostics only, never a model input
 ``observation.failure``             float32    ``1.0`` iff the safety constraint is violated at
                                                this frame, ``0.0`` otherwise (shape ``(1,)``)
+``observation.terminal`` (optional) float32    ``1.0`` on the last frame of an episode that the env
+                                               *terminated* (its action left the valid state space),
+                                               ``0.0`` elsewhere, also on the last frame of an episode
+                                               cut by the time limit: LeRobot's ``next.done`` without
+                                               truncations, stored where training windows reach it
 ==================================  =========  =====================================================
 
 Frame ``t`` holds the observation ``o_t``, the action ``a_t`` applied after observing it and the label
@@ -27,6 +32,7 @@ from collections.abc import Mapping, Sequence
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 FAILURE_KEY = "observation.failure"
+TERMINAL_KEY = "observation.terminal"
 ENV_STATE_KEY = OBS_ENV_STATE
 STATE_KEY = OBS_STATE
 ACTION_KEY = ACTION
@@ -46,11 +52,12 @@ def safety_features(
     action_names: Sequence[str],
     env_state_names: Sequence[str] | None = None,
     use_videos: bool = False,
+    terminal: bool = False,
 ) -> dict[str, dict]:
     """LeRobot ``features`` dict of a safety dataset.
 
     ``image_shapes`` maps each recorded modality (any subset of ``rgb``, ``ir``, ``tactile``) to its
-    ``(height, width)``; images are always stored with 3 channels.
+    ``(height, width)``; images are always stored with 3 channels. ``terminal`` adds ``observation.terminal``.
     """
     if not image_shapes:
         raise ValueError("a safety dataset needs at least one image modality (rgb, ir or tactile)")
@@ -75,6 +82,8 @@ def safety_features(
             "names": list(env_state_names),
         }
     features[FAILURE_KEY] = {"dtype": "float32", "shape": (1,), "names": ["failure"]}
+    if terminal:
+        features[TERMINAL_KEY] = {"dtype": "float32", "shape": (1,), "names": ["terminal"]}
     return features
 
 

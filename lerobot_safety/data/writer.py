@@ -43,6 +43,7 @@ from lerobot_safety.data.schema import (
     ENV_STATE_KEY,
     FAILURE_KEY,
     STATE_KEY,
+    TERMINAL_KEY,
     check_safety_dataset_features,
     image_key,
     recorded_modalities,
@@ -124,6 +125,7 @@ class SafetyDatasetWriter:
         self.state_dim = feats[STATE_KEY]["shape"][0]
         self.action_dim = feats[ACTION_KEY]["shape"][0]
         self.env_state_dim = feats[ENV_STATE_KEY]["shape"][0] if ENV_STATE_KEY in feats else None
+        self.records_terminal = TERMINAL_KEY in feats
         self._closed = False
 
     # ------------------------------------------------------------------ constructors
@@ -141,8 +143,10 @@ class SafetyDatasetWriter:
         use_videos: bool = False,
         overwrite: bool = False,
         image_writer_threads: int = 0,
+        terminal: bool = False,
     ) -> SafetyDatasetWriter:
-        features = safety_features(image_shapes, state_names, action_names, env_state_names, use_videos)
+        """A new safety dataset at ``root``; ``terminal`` also records ``observation.terminal`` per frame."""
+        features = safety_features(image_shapes, state_names, action_names, env_state_names, use_videos, terminal)
         root = prepare_root(root, overwrite=overwrite)
         if root.exists():  # LeRobotDataset.create wants to make the folder itself
             root.rmdir()
@@ -204,8 +208,12 @@ class SafetyDatasetWriter:
         failure: bool | float,
         environment_state: Any | None = None,
         task: str = "",
+        terminal: bool | float | None = None,
     ) -> None:
-        """Buffer one frame of the current episode (validated before anything is buffered)."""
+        """Buffer one frame of the current episode (validated before anything is buffered).
+
+        ``terminal`` (datasets with ``observation.terminal`` only, where it is required): whether the env
+        terminated the episode with this frame's action (not a time limit)."""
         if self._closed:
             raise RuntimeError("the writer is closed")
         if set(images) != set(self.modalities):
@@ -223,6 +231,16 @@ class SafetyDatasetWriter:
             frame[ENV_STATE_KEY] = self._vector(ENV_STATE_KEY, environment_state, self.env_state_dim)
         elif environment_state is not None:
             raise ValueError(f"this dataset has no {ENV_STATE_KEY} feature")
+        if self.records_terminal:
+            if terminal is None:
+                raise ValueError(f"this dataset records {TERMINAL_KEY}; pass terminal (True on the frame whose "
+                                 "action made the env terminate the episode)")
+            end = float(terminal)
+            if end not in (0.0, 1.0):
+                raise ValueError(f"terminal must be 0/1 (or a bool), got {terminal!r}")
+            frame[TERMINAL_KEY] = np.array([end], dtype=np.float32)
+        elif terminal is not None:
+            raise ValueError(f"this dataset has no {TERMINAL_KEY} feature (record it with terminal=True)")
         frame["task"] = task
         self.dataset.add_frame(frame)
 
