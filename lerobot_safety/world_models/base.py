@@ -163,6 +163,17 @@ class LatentWorldModel(ABC):
     def failure_probability(self, latent: Tensor, temperature: float = 1.0) -> Tensor:
         return failure_probability(self.margin(latent), temperature)
 
+    @property
+    def has_continuation(self) -> bool:
+        """Whether :meth:`continuation` predicts anything (the model has a continuation head)."""
+        return False
+
+    def continuation(self, latent: Tensor) -> Tensor | None:
+        """``P(the episode goes on)`` through the world-model step that led to each latent, shape
+        ``latent.shape[:-1]``; ``None`` when the model has no continuation head (every imagined step goes
+        on). Imagination uses it to stop where the env would have terminated the episode."""
+        return None
+
     @abstractmethod
     def encode_modalities(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Per input modality the encoder's embedding ``{m: [N, E_m]}`` of single frames ``{m: [N, ...]}``."""

@@ -149,6 +149,14 @@ class RSSMHyperParams:
     # ... and, weighted by kl_overshoot_scale (0: off), KL[sg(q_{t+k}) || p_{t+k|t}] with free_nats: the imagined
     # prior against the posterior of the frame it stands for (latent overshooting, as in PlaNet / DreamerV1).
     kl_overshoot_scale: float = 0.0
+    # Continuation head (DreamerV3's "cont"): c(f) = P(the episode goes on through the world-model step that
+    # led to f), a 2-layer MLP (margin_units) on the prior features, trained with a binary cross-entropy
+    # weighted by continue_scale (the two classes' means, summed): 1 on every real frame, 0 on the first frame
+    # past the end of an episode that the env *terminated* (left its valid state space; labels:
+    # observation.terminal). Imagination past such an end has no data behind it; the HJ filter's rollouts
+    # stop there (see lerobot_safety.hj).
+    continue_head: bool = False
+    continue_scale: float = 1.0
 
     def hyper_params(self) -> dict[str, Any]:
         """The fields of :class:`RSSMHyperParams` of this config (e.g. to build an :class:`RSSMConfig`)."""
@@ -173,6 +181,8 @@ class RSSMHyperParams:
         if self.margin_overshoot < 0 or self.overshoot_scale < 0 or self.kl_overshoot_scale < 0:
             raise ValueError("margin_overshoot, overshoot_scale and kl_overshoot_scale must be >= 0, got "
                              f"{self.margin_overshoot}, {self.overshoot_scale}, {self.kl_overshoot_scale}")
+        if self.continue_scale < 0:
+            raise ValueError(f"continue_scale must be >= 0, got {self.continue_scale}")
 
 
 @dataclass
@@ -480,6 +490,13 @@ class RSSM(nn.Module):
             nn.Linear(margin_in, cfg.margin_units), nn.LayerNorm(cfg.margin_units), nn.SiLU(),
             nn.Linear(cfg.margin_units, 1),
         )
+        # built last, and only when asked for: models without it keep their parameters and initialisation
+        self.continue_head = None
+        if cfg.continue_head:
+            self.continue_head = nn.Sequential(
+                nn.Linear(cfg.feature_dim, cfg.margin_units), nn.LayerNorm(cfg.margin_units), nn.SiLU(),
+                nn.Linear(cfg.margin_units, 1),
+            )
 
     def _encoder_out_dim(self, modality: str) -> int:
         enc = self.encoders[modality]
@@ -524,6 +541,13 @@ class RSSM(nn.Module):
         if self.config.margin_input == "stoch":
             features = features[..., -self.config.stoch :]
         return self.margin_head(features).squeeze(-1)
+
+    def continue_logit(self, features: Tensor) -> Tensor:
+        """Logit of ``c(f)``, shape ``features.shape[:-1]``: ``> 0`` predicts that the episode goes on through
+        the world-model step that led to ``f`` (``ValueError`` if the model has no continuation head)."""
+        if self.continue_head is None:
+            raise ValueError("this RSSM has no continuation head (continue_head=False)")
+        return self.continue_head(features).squeeze(-1)
 
     def _sample(self, sample: bool | None) -> bool:
         return self.training if sample is None else bool(sample)
@@ -768,6 +792,7 @@ class RSSM(nn.Module):
         mask: Tensor | None = None,
         is_first: Tensor | None = None,
         sample: bool | None = None,
+        terminal: Tensor | None = None,
     ) -> RSSMLossOutput:
         """The world-model objective of the module docstring on a batch of sequences.
 
@@ -776,8 +801,15 @@ class RSSM(nn.Module):
         (non-pad) frames. Metrics (detached 0-d tensors): ``loss``, ``recon_<m>``, ``kl``, ``kl_dyn``,
         ``kl_rep``, ``margin_loss``, ``margin_acc`` and, when both classes are present, ``margin_tpr``
         (unsafe recall), ``margin_tnr`` and ``margin_bal_acc``.
+
+        ``terminal[B, T]`` (required with ``continue_head``, else ignored) marks the frames that follow the
+        end of a terminated episode, i.e. pad frames whose prior the model imagined from the episode's last
+        real frame (:func:`continuation_targets`). The continuation loss then adds ``continue_loss`` and, per
+        class present, ``continue_acc`` (real frames predicted to go on) and ``continue_end_recall``.
         """
         cfg = self.config
+        if cfg.continue_head and terminal is None:
+            raise ValueError("continue_head=True needs the terminal flags of the frames (terminal=...)")
         posterior, prior = self.observe(obs, actions, is_first=is_first, sample=sample)
         batch, steps = actions.shape[:2]
         valid = torch.ones(batch, steps, dtype=torch.bool, device=actions.device) if mask is None else mask.bool()
@@ -831,8 +863,33 @@ class RSSM(nn.Module):
                 os_metrics = margin_sign_metrics(os_margin.detach(), os_unsafe, os_valid)
                 if "margin_bal_acc" in os_metrics:
                     metrics["overshoot_bal_acc"] = os_metrics["margin_bal_acc"]
+        if cfg.continue_head:
+            cont_loss, cont_metrics = self._continue_loss(prior, valid, terminal.reshape(batch, steps).bool())
+            total = total + cfg.continue_scale * cont_loss
+            metrics.update(cont_metrics)
         metrics["loss"] = total.detach()
         return RSSMLossOutput(total, metrics, posterior, prior, margin)
+
+    def _continue_loss(self, prior: LatentState, valid: Tensor, terminal: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Binary cross-entropy of ``c`` on the prior features, target 1 on ``valid`` frames and 0 on ``terminal``
+        ones (frames that are neither do not count), as the hinge does it: the mean over each class, summed
+        (a class absent from the batch adds 0), so the few episode ends weigh as much as the many real frames.
+        Returns the loss and its metrics."""
+        if (valid & terminal).any():
+            raise ValueError("a frame cannot be both real (mask) and past the end of its episode (terminal)")
+        logit = self.continue_logit(self.features(prior))
+        bce = F.binary_cross_entropy_with_logits(logit, valid.to(logit.dtype), reduction="none")
+        loss = logit.sum() * 0.0
+        for cls in (valid, terminal):
+            if cls.any():
+                loss = loss + (bce * cls.to(bce.dtype)).sum() / cls.sum()
+        pred_on = logit.detach() > 0
+        metrics = {"continue_loss": loss.detach()}
+        if valid.any():
+            metrics["continue_acc"] = (pred_on & valid).sum() / valid.sum()
+        if terminal.any():
+            metrics["continue_end_recall"] = (~pred_on & terminal).sum() / terminal.sum()
+        return loss, metrics
 
 
 def _overshoot_index(steps: int, horizon: int, device: torch.device) -> Tensor:
@@ -913,6 +970,15 @@ class RSSMWorldModel(LatentWorldModel):
 
     def margin(self, latent: Tensor) -> Tensor:
         return self.rssm.margin(latent)
+
+    @property
+    def has_continuation(self) -> bool:
+        return self.rssm.continue_head is not None
+
+    def continuation(self, latent: Tensor) -> Tensor | None:
+        if self.rssm.continue_head is None:
+            return None
+        return torch.sigmoid(self.rssm.continue_logit(latent))
 
     def encode_modalities(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         return {m: self.rssm.encode_modality(m, x) for m, x in obs.items()}

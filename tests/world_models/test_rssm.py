@@ -25,6 +25,7 @@ from lerobot_safety.policies.safety_rssm.processor_safety_rssm import make_safet
 from lerobot_safety.world_models import RSSM, LatentState, RSSMConfig, diag_gaussian_kl, hinge_margin_loss
 
 RGB, IR, FAIL = "observation.images.rgb", "observation.images.ir", "observation.failure"
+TERM = "observation.terminal"
 SIZE, B, T = 16, 4, 6
 VARIANTS = {"rgb": (["rgb"], ["rgb"]), "mm": (["rgb", "ir"], ["rgb", "ir"]), "rgb_mm": (["rgb"], ["rgb", "ir"])}
 
@@ -63,8 +64,12 @@ def make_config(variant: str = "rgb_mm", **overrides) -> SafetyRSSMConfig:
     return SafetyRSSMConfig(**kwargs)
 
 
-def make_batch(seed: int = 0, batch: int = B, steps: int = T, episodes: list[int] | None = None) -> dict:
-    """A preprocessed lerobot-train batch: [B, T] windows, pad flags, labels and episode indices."""
+def make_batch(seed: int = 0, batch: int = B, steps: int = T, episodes: list[int] | None = None,
+               ended: bool = False) -> dict:
+    """A preprocessed lerobot-train batch: [B, T] windows, pad flags, labels and episode indices.
+
+    ``ended``: with ``observation.terminal``, the episode of the last window (which runs past its end) was
+    terminated by the env: its pad frames hold the last frame's flag, 1, as LeRobot pads them."""
     g = torch.Generator().manual_seed(seed)
     failure = (torch.rand(batch, steps, 1, generator=g) < 0.3).float()
     failure[0, :, 0] = torch.tensor([0, 1] * (steps // 2), dtype=torch.float32)  # both classes present
@@ -79,7 +84,10 @@ def make_batch(seed: int = 0, batch: int = B, steps: int = T, episodes: list[int
         ACTION: torch.randn(batch, steps, 2, generator=g),
         "episode_index": torch.tensor(episodes if episodes is not None else list(range(batch))),
     }
-    for key in (RGB, IR, OBS_STATE, OBS_ENV_STATE, FAIL, ACTION):
+    if ended:
+        out[TERM] = torch.zeros(batch, steps, 1)
+        out[TERM][-1, steps - 3 :] = 1.0  # the last real frame and, padded with it, the frames after it
+    for key in (RGB, IR, OBS_STATE, OBS_ENV_STATE, FAIL, ACTION, *([TERM] if ended else [])):
         out[f"{key}_is_pad"] = pad
     return out
 
@@ -98,7 +106,7 @@ def tiny_rssm(**overrides) -> RSSM:
     "variant,overrides",
     [("rgb", {}), ("mm", {}), ("rgb_mm", {}),
      ("rgb_mm", {"use_state": True, "reconstruction_targets": ["rgb", "ir", "state"]}),
-     ("mm", {"margin_input": "stoch"}), ("mm", {"cnn_intensity_skip": True})],
+     ("mm", {"margin_input": "stoch"}), ("mm", {"cnn_intensity_skip": True}), ("mm", {"continue_head": True})],
 )
 def test_one_training_step_changes_every_parameter(variant, overrides):
     torch.manual_seed(0)
@@ -114,7 +122,7 @@ def test_one_training_step_changes_every_parameter(variant, overrides):
     assert len(groups) == n_trainable, "every trainable parameter must be in exactly one param group"
 
     before = {n: p.detach().clone() for n, p in policy.named_parameters()}
-    loss, log = policy.forward(make_batch())
+    loss, log = policy.forward(make_batch(ended=config.continue_head))
     assert log["kl"] > config.free_nats, "precondition: the KL exceeds the free bits, so the prior gets gradients"
     loss.backward()
     no_grad = [n for n, p in policy.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
@@ -543,3 +551,89 @@ def test_preprocessor_normalises_state_and_action_but_never_the_label():
     assert torch.equal(out[f"{FAIL}_is_pad"], batch[f"{FAIL}_is_pad"])
     action = post(out[ACTION][:, 0])
     torch.testing.assert_close(action, batch[ACTION][:, 0])
+
+
+# ------------------------------------------------------------------------------------ continuation head
+def test_continuation_loss_by_hand_on_the_prior_imagined_from_the_last_real_frame():
+    """c is trained on the prior features: 1 on real frames, 0 on the first frame past a terminated episode's end,
+    each class's mean binary cross-entropy, summed; the later pad frames, and what the pad frames hold, never count."""
+    torch.manual_seed(0)
+    model = tiny_rssm(input_modalities=("rgb", "ir"), reconstruction_targets=("rgb", "ir"), continue_head=True,
+                      continue_scale=2.0).eval()
+    batch = make_batch(ended=True)
+    obs, actions = {"rgb": batch[RGB], "ir": batch[IR]}, batch[ACTION]
+    valid = ~batch[f"{RGB}_is_pad"]
+    terminal = torch.zeros(B, T, dtype=torch.bool)
+    terminal[-1, T - 2] = True  # the first pad frame of the last window
+    res = model.loss(obs, actions, batch[FAIL][..., 0], valid, terminal=terminal)
+    _, prior = model.observe(obs, actions, sample=False)
+    x = model.continue_logit(model.features(prior))
+    expected = torch.nn.functional.softplus(-x[valid]).mean() + torch.nn.functional.softplus(x[terminal]).mean()
+    torch.testing.assert_close(res.metrics["continue_loss"], expected)
+    # it enters the objective with weight continue_scale
+    plain = tiny_rssm(input_modalities=("rgb", "ir"), reconstruction_targets=("rgb", "ir"))
+    missing, unexpected = plain.load_state_dict(model.state_dict(), strict=False)
+    assert not missing and all(k.startswith("continue_head.") for k in unexpected)
+    base = plain.eval().loss(obs, actions, batch[FAIL][..., 0], valid)
+    torch.testing.assert_close(res.loss, base.loss + 2.0 * expected)
+    assert {"continue_acc", "continue_end_recall"} <= set(res.metrics)
+    # the prior at the end is imagined from the last real frame: nothing the pad frames hold changes the loss
+    other = {m: v.clone() for m, v in obs.items()}
+    for v in other.values():
+        v[-1, T - 2 :] = torch.rand_like(v[-1, T - 2 :])
+    again = model.loss(other, actions, batch[FAIL][..., 0], valid, terminal=terminal)
+    torch.testing.assert_close(again.loss, res.loss)
+
+
+def test_continuation_head_is_optional_and_checked():
+    torch.manual_seed(0)
+    plain = tiny_rssm()
+    torch.manual_seed(0)
+    with_head = tiny_rssm(continue_head=True)
+    # built last: a model without it keeps its parameters, names and initialisation
+    shared = plain.state_dict()
+    assert all(torch.equal(v, with_head.state_dict()[k]) for k, v in shared.items())
+    assert set(with_head.state_dict()) - set(shared) == {k for k in with_head.state_dict() if k.startswith("continue_head.")}
+    batch = make_batch(ended=True)
+    obs = {"rgb": batch[RGB], "ir": batch[IR]}
+    valid = ~batch[f"{RGB}_is_pad"]
+    with pytest.raises(ValueError, match="terminal"):
+        with_head.loss(obs, batch[ACTION], batch[FAIL][..., 0], valid)
+    with pytest.raises(ValueError, match="both real"):
+        with_head.loss(obs, batch[ACTION], batch[FAIL][..., 0], valid, terminal=valid.clone())
+    with pytest.raises(ValueError, match="no continuation head"):
+        plain.continue_logit(torch.zeros(2, 24))
+    from lerobot_safety.world_models.rssm import RSSMWorldModel
+
+    assert not RSSMWorldModel(plain).has_continuation and RSSMWorldModel(plain).continuation(torch.zeros(2, 24)) is None
+    wm = RSSMWorldModel(with_head)
+    p = wm.continuation(torch.randn(5, wm.latent_dim))
+    assert wm.has_continuation and p.shape == (5,) and ((p > 0) & (p < 1)).all()
+    with pytest.raises(ValueError, match="continue_scale"):
+        tiny_rssm(continue_head=True, continue_scale=-1.0)
+
+
+def test_policy_reads_the_episode_ends_from_the_terminal_label():
+    torch.manual_seed(0)
+    policy = SafetyRSSMPolicy(make_config("mm", continue_head=True)).eval()
+    batch = make_batch(ended=True)
+    _, log = policy.forward(batch)
+    # the only end in the batch is the last window's first pad frame
+    x = policy.model.continue_logit(policy.model.features(policy.model.observe(policy.observations(batch),
+                                                                               batch[ACTION], sample=False)[1]))
+    assert log["continue_end_recall"] == float(x[-1, T - 2] < 0)
+    # the same windows from an episode cut by the time limit (padded with a last-frame flag of 0) have no end
+    cut = dict(batch, **{TERM: torch.zeros_like(batch[TERM])})
+    _, log_cut = policy.forward(cut)
+    assert "continue_end_recall" not in log_cut and "continue_acc" in log_cut
+    with pytest.raises(KeyError, match="observation.terminal"):
+        policy.forward(make_batch())
+
+    class Meta:
+        total_episodes = 20
+        features: ClassVar[dict] = {FAIL: {"shape": (1,)}}
+
+    with pytest.raises(ValueError, match="--terminal"):
+        SafetyRSSMPolicy(make_config("rgb", continue_head=True), dataset_meta=Meta())
+    with pytest.raises(ValueError, match="terminal_key"):
+        make_config("rgb", terminal_key="next.done")

@@ -78,6 +78,8 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
     # Expected image height = width (checked against the dataset); None accepts the dataset's size.
     image_size: int | None = 128
     failure_key: str = "observation.failure"
+    # the continuation head's labels (continue_head=True): record the dataset with `lerobot-safety record --terminal`
+    terminal_key: str = "observation.terminal"
     # "fixed": DreamerV3's x - 0.5 per modality; "dataset_stats": per-channel mean/std of each modality.
     image_normalization: str = "fixed"
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -130,11 +132,12 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.image_size is not None and self.image_size < 1:
             raise ValueError(f"image_size must be positive or null, got {self.image_size}")
-        if self.failure_key == OBS_ENV_STATE or not self.failure_key.startswith("observation."):
-            raise ValueError(
-                f"failure_key must be an `observation.*` label key (so that lerobot-train loads it as a "
-                f"sequence), got {self.failure_key!r}"
-            )
+        for name, key in (("failure_key", self.failure_key), ("terminal_key", self.terminal_key)):
+            if key == OBS_ENV_STATE or not key.startswith("observation."):
+                raise ValueError(
+                    f"{name} must be an `observation.*` label key (so that lerobot-train loads it as a "
+                    f"sequence), got {key!r}"
+                )
         if self.drop_n_last_frames < 0:
             raise ValueError(f"drop_n_last_frames must be >= 0, got {self.drop_n_last_frames}")
 
@@ -177,7 +180,7 @@ class SafetyRSSMConfig(PreTrainedConfig, RSSMHyperParams):
                 raise ValueError(f"the dataset must have a 1-D `{ACTION}` feature, got {self.output_features}")
         self.input_features = {k: available[k] for k in self.input_keys}
         self.reconstruction_features = {k: available[k] for k in self.target_keys if k not in self.input_features}
-        leaked = {self.failure_key, OBS_ENV_STATE} & set(self.input_features)
+        leaked = {self.failure_key, self.terminal_key, OBS_ENV_STATE} & set(self.input_features)
         if leaked:  # cannot happen after pruning; kept as a guard for future edits
             raise ValueError(f"privileged keys {sorted(leaked)} must never be model inputs")
 

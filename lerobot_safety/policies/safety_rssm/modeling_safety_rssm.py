@@ -26,6 +26,7 @@ from lerobot_safety.checkpoints import (  # noqa: F401  (CheckpointMismatchError
     CheckpointMismatchError,
     StrictPretrainedLoading,
 )
+from lerobot_safety.data.episode_ends import ends_of_terminated_episodes
 from lerobot_safety.data.splits import split_episodes
 from lerobot_safety.world_models.rssm import RSSM, STATE_MODALITY, LatentState, RSSMConfig, RSSMWorldModel
 
@@ -104,6 +105,12 @@ class SafetyRSSMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
             )
         if tuple(features[config.failure_key]["shape"]) != (1,):
             raise ValueError(f"{config.failure_key} must have shape (1,), got {features[config.failure_key]['shape']}")
+        if config.continue_head and config.terminal_key not in features:
+            raise ValueError(
+                f"continue_head=True needs the per-frame label {config.terminal_key!r} (which episodes the env "
+                "terminated), and the dataset has none: record it with `lerobot-safety record --terminal`, or "
+                "set --policy.continue_head=false"
+            )
 
     @staticmethod
     def _resolve_val_episodes(config: SafetyRSSMConfig, total_episodes: int) -> list[int]:
@@ -171,6 +178,8 @@ class SafetyRSSMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
     def _valid_mask(self, batch: Mapping[str, Tensor], batch_size: int, steps: int, device: torch.device) -> Tensor:
         """``[B, T]`` True on real frames: False where any used key is padded past the episode end."""
         keys = [*self.config.input_keys, *self.config.target_keys, ACTION, self.config.failure_key]
+        if self.config.continue_head:
+            keys.append(self.config.terminal_key)
         pad = torch.zeros(batch_size, steps, dtype=torch.bool, device=device)
         for key in dict.fromkeys(keys):
             flag = batch.get(f"{key}_is_pad")
@@ -200,19 +209,26 @@ class SafetyRSSMPolicy(StrictPretrainedLoading, PreTrainedPolicy):
         failure = batch[cfg.failure_key].reshape(batch_size, steps)
         valid = self._valid_mask(batch, batch_size, steps, actions.device)
         is_val = self._val_rows(batch, batch_size, actions.device)
+        terminal = None
+        if cfg.continue_head:
+            if cfg.terminal_key not in batch:
+                raise KeyError(f"the batch has no {cfg.terminal_key!r}, the labels of the continuation head")
+            terminal = ends_of_terminated_episodes(batch[cfg.terminal_key].reshape(batch_size, steps), ~valid)
 
         log: dict[str, float] = {}
         train_rows = ~is_val
         if train_rows.any():
             rows = train_rows if not train_rows.all() else slice(None)
-            res = self.model.loss(_rows(obs, rows), actions[rows], failure[rows], valid[rows])
+            res = self.model.loss(_rows(obs, rows), actions[rows], failure[rows], valid[rows],
+                                  terminal=None if terminal is None else terminal[rows])
             loss = res.loss
             log.update({k: float(v) for k, v in res.metrics.items() if k != "loss"})
         else:  # a batch of validation windows only: a zero loss that still reaches the parameters
             loss = sum(p.sum() for p in self.model.margin_parameters()) * 0.0
         if is_val.any():
             with torch.no_grad():
-                res = self.model.loss(_rows(obs, is_val), actions[is_val], failure[is_val], valid[is_val], sample=False)
+                res = self.model.loss(_rows(obs, is_val), actions[is_val], failure[is_val], valid[is_val], sample=False,
+                                      terminal=None if terminal is None else terminal[is_val])
             log.update({f"val_{k}": float(v) for k, v in res.metrics.items()})
             log["val_frames"] = float(valid[is_val].sum())
         return loss, log
