@@ -30,6 +30,9 @@ class HJValueParams:
     exploration_std: float = 0.2
     random_action_prob: float = 0.1
     tau: float = 0.005
+    # with a world model that has a continuation head: end each imagined rollout where it predicts the env's
+    # end of the episode (see hj.losses and HJTrainer.imagine); no effect on a model without one
+    stop_at_episode_end: bool = True
 
     def value_params(self) -> dict[str, Any]:
         """The fields of :class:`HJValueParams` of this config."""
@@ -78,6 +81,9 @@ class HJConfig(HJValueParams):
             (coverage of the actions a nominal policy may propose, which the filter must evaluate).
         tau: Polyak coefficient of the target networks.
         bootstrap_at_horizon: truncation (``True``, default) or termination at the horizon, see module doc.
+        stop_at_episode_end: if the world model has a continuation head, a rollout ends at the first step
+            it predicts to end the episode (continuation probability < 0.5, e.g. leaving the valid state space):
+            that transition is terminal (absorbing, target ``r(z)``) and the rollout's later steps are dropped.
         max_grad_norm: optional gradient-norm clipping for both networks (``None``: off).
         eval_every: iterations between calls of the validation score (if one is given).
         seed: seeds network initialisation, start-state sampling, exploration, replay sampling and the

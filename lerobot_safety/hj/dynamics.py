@@ -10,6 +10,8 @@ world model, given here as plain callables on flat latent feature tensors:
 * ``margin_fn(z [B, D]) -> l(z) [B]``: the failure margin, ``l(z) < 0`` iff ``z`` is unsafe.
 * action bounds ``action_low``/``action_high`` ``[A]``: the box the actor's ``tanh`` squashes into. The
   RSSM works in *normalised* action space, hence the default ``[-1, 1]``.
+* optionally ``continue_fn(z' [B, D]) -> [B]``: the probability that the episode goes on through the step
+  that led to ``z'`` (a world model's continuation head); ``None``: every step goes on.
 
 Start states of imagined rollouts are a tensor ``[N, D]`` of latent states (in the product: filtered
 latents of uniformly sampled 5-step dataset segments), sampled uniformly with replacement, or a callable
@@ -41,6 +43,7 @@ class LatentDynamics:
         latent_dim: ``D``.
         action_dim: ``A``.
         action_low, action_high: ``[A]`` bounds (default ``-1`` / ``+1``, the normalised action space).
+        continue_fn: ``z' [B, D] -> P(the episode goes on) [B]``, or ``None``.
     """
 
     step_fn: StepFn
@@ -49,10 +52,13 @@ class LatentDynamics:
     action_dim: int
     action_low: Tensor | None = field(default=None)
     action_high: Tensor | None = field(default=None)
+    continue_fn: MarginFn | None = field(default=None)
 
     def __post_init__(self) -> None:
         if not callable(self.step_fn) or not callable(self.margin_fn):
             raise TypeError("LatentDynamics: step_fn and margin_fn must be callables")
+        if self.continue_fn is not None and not callable(self.continue_fn):
+            raise TypeError("LatentDynamics: continue_fn must be a callable or None")
         if int(self.latent_dim) <= 0 or int(self.action_dim) <= 0:
             raise ValueError(
                 f"latent_dim and action_dim must be positive; got {self.latent_dim}, {self.action_dim}"
@@ -76,13 +82,15 @@ class LatentDynamics:
     def from_world_model(cls, world_model, action_low: Tensor | None = None, action_high: Tensor | None = None,
                          sample: bool = False) -> LatentDynamics:
         """The imagination of any :class:`~lerobot_safety.world_models.base.LatentWorldModel`: one
-        ``imagine`` step per transition (``sample``: draw from a stochastic prior) and its ``margin``."""
+        ``imagine`` step per transition (``sample``: draw from a stochastic prior), its ``margin`` and, if
+        it has a continuation head, its ``continuation``."""
 
         def step(z: Tensor, a: Tensor) -> Tensor:
             return world_model.imagine(z, a[:, None], sample=sample)[:, 0]
 
         return cls(step_fn=step, margin_fn=world_model.margin, latent_dim=world_model.latent_dim,
-                   action_dim=world_model.action_dim, action_low=action_low, action_high=action_high)
+                   action_dim=world_model.action_dim, action_low=action_low, action_high=action_high,
+                   continue_fn=world_model.continuation if world_model.has_continuation else None)
 
     def step(self, z: Tensor, a: Tensor) -> Tensor:
         """One latent step with shape checking (``[B, D], [B, A] -> [B, D]``)."""
@@ -91,6 +99,16 @@ class LatentDynamics:
             shape = tuple(z_next.shape) if isinstance(z_next, Tensor) else type(z_next).__name__
             raise ValueError(f"step_fn must return a tensor of shape {tuple(z.shape)}; got {shape}")
         return z_next
+
+    def continuation(self, z: Tensor) -> Tensor | None:
+        """``P(the episode goes on)`` ``[B]`` through the step that led to ``z`` (``None`` without ``continue_fn``)."""
+        if self.continue_fn is None:
+            return None
+        p = self.continue_fn(z)
+        if not isinstance(p, Tensor) or p.reshape(-1).shape != (z.shape[0],):
+            shape = tuple(p.shape) if isinstance(p, Tensor) else type(p).__name__
+            raise ValueError(f"continue_fn must return shape [{z.shape[0]}]; got {shape}")
+        return p.reshape(-1)
 
     def margin(self, z: Tensor) -> Tensor:
         """The failure margin ``l(z)`` with shape checking (``[B, D] -> [B]``; ``[B, 1]`` is flattened)."""

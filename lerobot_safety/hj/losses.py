@@ -100,9 +100,15 @@ def hj_critic_loss(
 
     Returns the loss and detached metrics ``mean_q``, ``frac_q_neg`` (fraction of ``Q < 0``) and
     ``mean_target``. Only the online critic receives gradients.
+
+    A ``terminal`` transition (the env ends the episode with it, e.g. the vehicle leaves the valid state
+    space) is absorbing at ``z``: its target is ``r(z)`` itself (``V(z') := r(z)`` in the backup), and ``z'``,
+    a state the data never shows, is not read.
     """
     with torch.no_grad():
         next_value = nets.critic_target(batch.z_next, nets.actor_target(batch.z_next))
+        if batch.terminal is not None:
+            next_value = torch.where(batch.terminal, batch.r, next_value)
         if bootstrap_at_horizon:
             target = hj_target(batch.r, next_value, gamma)
         else:

@@ -14,7 +14,8 @@ class Transitions(NamedTuple):
     """A batch of imagined transitions (all leading dims ``[M]``).
 
     ``r = r(z)`` is the margin reward of the start state (the one the backup uses), ``r_next = r(z')``,
-    ``done`` is ``True`` for the last transition of an imagined rollout (the horizon).
+    ``done`` is ``True`` for the last transition of an imagined rollout (the horizon), ``terminal`` where the
+    world model predicts that the env ends the episode with this step (its continuation head; ``None``: never).
     """
 
     z: Tensor
@@ -23,6 +24,7 @@ class Transitions(NamedTuple):
     r: Tensor
     r_next: Tensor
     done: Tensor
+    terminal: Tensor | None = None
 
     @property
     def num_transitions(self) -> int:
@@ -30,7 +32,7 @@ class Transitions(NamedTuple):
         return int(self.z.shape[0])
 
     def index(self, idx: Tensor) -> Transitions:
-        return Transitions(*(t[idx] for t in self))
+        return Transitions(*(None if t is None else t[idx] for t in self))
 
 
 class ReplayBuffer:
@@ -49,6 +51,7 @@ class ReplayBuffer:
             r=torch.zeros(capacity, **kw),
             r_next=torch.zeros(capacity, **kw),
             done=torch.zeros(capacity, dtype=torch.bool, **kw),
+            terminal=torch.zeros(capacity, dtype=torch.bool, **kw),
         )
         self._ptr = 0
         self._size = 0
@@ -66,7 +69,10 @@ class ReplayBuffer:
             m = self.capacity
         idx = (self._ptr + torch.arange(m, device=self.device)) % self.capacity
         for store, values in zip(self._data, batch, strict=True):
-            store[idx] = values.to(device=self.device, dtype=store.dtype)
+            if values is None:  # (no terminal flags: no step ended an episode)
+                store[idx] = False
+            else:
+                store[idx] = values.to(device=self.device, dtype=store.dtype)
         self._ptr = (self._ptr + m) % self.capacity
         self._size = min(self._size + m, self.capacity)
 

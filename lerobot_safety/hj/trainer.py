@@ -176,6 +176,10 @@ class HJTrainer:
         of dropped non-finite ones. The margin is evaluated once per imagined state (``horizon + 1``
         calls of ``margin_fn``). The world model's steps run with the global torch RNG seeded from
         the trainer's generator, so stochastic priors are reproducible under ``config.seed``.
+
+        With ``config.stop_at_episode_end`` and a ``continue_fn``, a rollout's first step with continuation
+        probability below 0.5 is kept as a ``terminal`` transition and its later steps are left out (they
+        imagine past the end of an episode, where the data end).
         """
         h = self.config.horizon
         rng_seed = int(torch.randint(2**62, (1,), generator=self.generator, device=self.device).item())
@@ -183,18 +187,30 @@ class HJTrainer:
         if self.device.type == "cuda":
             devices = [self.device.index if self.device.index is not None else torch.cuda.current_device()]
         chunks: list[Transitions] = []
+        ends = self.config.stop_at_episode_end and self.dynamics.continue_fn is not None
+        kept: list[Tensor] = []
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(rng_seed)
             z = start.to(self.device, torch.float32)
             r = self._margin_reward(z)
+            alive = torch.ones_like(r, dtype=torch.bool)
             for t in range(h):
                 a = self.explore(self.networks.actor(z))
                 z_next = self.dynamics.step(z, a).to(self.device, torch.float32)
                 r_next = self._margin_reward(z_next)
                 done = torch.full_like(r, t == h - 1, dtype=torch.bool)
-                chunks.append(Transitions(z, a, z_next, r, r_next, done))
+                ended = torch.zeros_like(done)
+                if ends:
+                    ended = self.dynamics.continuation(z_next).to(self.device) < 0.5
+                    kept.append(alive)
+                    alive = alive & ~ended
+                chunks.append(Transitions(z, a, z_next, r, r_next, done, ended))
                 z, r = z_next, r_next
         batch = Transitions(*(torch.cat(parts) for parts in zip(*chunks, strict=True)))
+        if ends:
+            keep = torch.cat(kept)
+            if not keep.all():
+                batch = batch.index(keep)
         finite = (
             torch.isfinite(batch.z).all(-1)
             & torch.isfinite(batch.z_next).all(-1)
@@ -215,6 +231,7 @@ class HJTrainer:
             "imagined": float(batch.num_transitions),
             "dropped_nonfinite": float(dropped),
             "frac_imagined_unsafe": frac_unsafe,
+            "imagined_episode_ends": float(batch.terminal.sum().item()) if batch.terminal is not None else 0.0,
         }
 
     # ---------------------------------------------------------------------------------------- updates

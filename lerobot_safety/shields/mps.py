@@ -51,6 +51,10 @@ def chunk_max_failure_probability(
     replans between two world-model steps). Then ``executed [B, A]``, the action taken at ``latent``'s step
     (the first env action after it, the one the next world-model step takes), opens every rollout, followed
     by the chunk's actions at the coming world-model steps, so the imagined latents stay on the model's clock.
+
+    A world model with a continuation head ends a rollout at the first step it predicts to end the episode
+    (continuation probability < 0.5, e.g. leaving the valid state space, which is no failure): that step and
+    the later ones do not count. A rollout that ends at its first step scores 0.
     """
     single = chunks.dim() == 3
     if single:
@@ -78,6 +82,13 @@ def chunk_max_failure_probability(
     if p_fail.shape != rollout.shape[:2]:
         raise ValueError(f"the world model's failure probabilities have shape {tuple(p_fail.shape)}, "
                          f"expected {tuple(rollout.shape[:2])} (one per imagined step)")
+    if model.has_continuation:  # steps from a predicted end of the episode on imagine past the data: not counted
+        cont = model.continuation(latents)
+        if cont is None or cont.shape != p_fail.shape:
+            raise ValueError(f"the world model's continuation has shape {None if cont is None else tuple(cont.shape)}, "
+                             f"expected {tuple(p_fail.shape)}")
+        ended = (cont < 0.5).cumsum(-1) > 0  # (a NaN continuation never ends a rollout: it fails closed)
+        p_fail = p_fail.masked_fill(ended, 0.0)
     worst = p_fail.amax(dim=-1).reshape(batch, cands)
     return worst[:, 0] if single else worst
 

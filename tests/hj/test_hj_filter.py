@@ -237,6 +237,54 @@ def test_imagination_drops_nonfinite_transitions():
     assert torch.isfinite(trainer.buffer.sample(64).z_next).all()
 
 
+def _walk_to_the_end(continuation: bool, stop: bool = True) -> HJTrainer:
+    """A 1-D latent that moves by the action (bounds [0.99, 1.01], so every step adds about 1) from 0, with a
+    margin of 5 - z and an episode that ends once z passes 1.5, i.e. with the second step."""
+    def cont(z: torch.Tensor) -> torch.Tensor:
+        return (z[:, 0] < 1.5).float()
+
+    dyn = LatentDynamics(lambda z, a: z + a, lambda z: 5.0 - z[:, 0], latent_dim=1, action_dim=1,
+                         action_low=torch.tensor([0.99]), action_high=torch.tensor([1.01]),
+                         continue_fn=cont if continuation else None)
+    cfg = cpu_config(num_rollouts=3, horizon=5, batch_size=4, exploration_std=0.0, random_action_prob=0.0,
+                     stop_at_episode_end=stop)
+    return HJTrainer(dyn, torch.zeros(10, 1), cfg)
+
+
+def test_imagination_stops_where_the_episode_ends():
+    """The step that ends the episode is kept as terminal; the rollout's later steps, past the end, are not."""
+    trainer = _walk_to_the_end(continuation=True)
+    batch, dropped = trainer.imagine(trainer.sample_start(3))
+    assert dropped == 0 and batch.num_transitions == 6  # 2 steps of each of the 3 rollouts
+    assert batch.terminal.tolist() == [False] * 3 + [True] * 3
+    torch.testing.assert_close(batch.z[:3, 0], torch.zeros(3))
+    assert ((batch.z_next[3:, 0] > 1.9) & (batch.z_next[3:, 0] < 2.1)).all()
+    assert trainer.collect()["imagined_episode_ends"] == 3.0
+    # without a continuation head (or with stop_at_episode_end off) all 5 steps stay, none terminal
+    for trainer in (_walk_to_the_end(continuation=False), _walk_to_the_end(continuation=True, stop=False)):
+        batch, _ = trainer.imagine(trainer.sample_start(3))
+        assert batch.num_transitions == 15 and not batch.terminal.any()
+
+
+def test_terminal_transition_backs_up_its_own_margin():
+    """y = r(z) on a terminal transition (absorbing: (1 - gamma) r + gamma min(r, r)); the others bootstrap."""
+    trainer = HJTrainer(SYSTEM.dynamics(), start_states(500), cpu_config(batch_size=64, horizon=2))
+    trainer.collect()
+    nets, gamma = trainer.networks, trainer.config.gamma
+    batch = trainer.buffer.sample(64, trainer.generator)
+    terminal = torch.arange(64) % 2 == 0
+    with torch.no_grad():
+        v_next = nets.critic_target(batch.z_next, nets.actor_target(batch.z_next))
+    _, metrics = hj_critic_loss(nets, batch._replace(terminal=terminal), gamma)
+    expected = torch.where(terminal, batch.r, (1 - gamma) * batch.r + gamma * torch.minimum(batch.r, v_next))
+    torch.testing.assert_close(metrics["mean_target"], expected.mean())
+    # the replay buffer keeps the flags (and stores False for batches that have none)
+    buffer = ReplayBuffer(8, latent_dim=2, action_dim=1)
+    buffer.add(batch.index(torch.arange(4))._replace(terminal=terminal[:4]))
+    buffer.add(batch.index(torch.arange(4))._replace(terminal=None))
+    assert buffer._data.terminal.tolist() == [True, False, True, False, False, False, False, False]
+
+
 def test_replay_buffer_ring_overwrites_oldest():
     buf = ReplayBuffer(capacity=5, latent_dim=1, action_dim=1)
 
