@@ -151,3 +151,28 @@ def test_vehicle_stays_a_visible_blob_at_small_image_sizes():
         _, ir = ThermalUnicycleRenderer(size).render(state, burnt=False)
         body = int((ir[..., 0] == ir_intensity(0.5)).sum())
         assert abs(body - np.pi * radius_px**2) <= np.pi * radius_px, (size, body)
+
+
+def test_random_demonstrator_holds_each_control_for_hold_steps():
+    """hold=k: one uniform draw every k-th step, the same stream of draws as the i.i.d. demonstrator's."""
+    from lerobot_safety.envs.thermal_unicycle.demonstrator import UnicycleDemonstrator
+
+    pos = np.zeros((2, 4))
+    independent = UnicycleDemonstrator("random", seed=5)
+    iid = [independent(pos) for _ in range(3)]
+    holding = UnicycleDemonstrator("random", seed=5, hold=4)
+    held = [holding(pos) for _ in range(10)]
+    for step, action in enumerate(held):
+        np.testing.assert_array_equal(action, iid[step // 4])
+    low, high = tu.DEFAULT_PARAMS.action_low, tu.DEFAULT_PARAMS.action_high
+    assert all(((a >= low) & (a <= high)).all() for a in held)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="hold must be an int"):
+            UnicycleDemonstrator("random", hold=bad)
+    with pytest.raises(ValueError, match="random"):
+        UnicycleDemonstrator("goal", hold=2)
+    # through the env's registry, as `lerobot-safety record --option hold=4` passes it
+    make = tu.ENV_SPEC.demonstrator("random", 5, hold=4)
+    obs = {"agent_pos": np.zeros(4, np.float32)}
+    first = [make(obs, {}) for _ in range(5)]
+    assert all(np.array_equal(a, first[0]) for a in first[:4]) and not np.array_equal(first[3], first[4])

@@ -33,8 +33,8 @@ def _make_data_env(image_size: int, max_steps: int) -> ThermalUnicycleGymEnv:
 
 
 def _demonstrator(mode: str):
-    def make(seed: int, goal=None):
-        controller = UnicycleDemonstrator(mode=mode, goal=goal, seed=seed)
+    def make(seed: int, goal=None, hold: int = 1):
+        controller = UnicycleDemonstrator(mode=mode, goal=goal, seed=seed, hold=hold)
         return lambda obs, info: controller(obs["agent_pos"])[0].astype("float32")
 
     return make

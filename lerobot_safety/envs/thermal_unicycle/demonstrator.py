@@ -8,7 +8,11 @@
   imperfection of a person with a joystick. With ``goal=(0, 0)`` it is the "keep the pan on the plate"
   nominal: it drives into the hot disk and stays there.
 * ``"stay"``: the "do nothing / stay" nominal: no steering, brake to standstill.
-* ``"random"``: the paper's data: controls i.i.d. uniform within their bounds.
+* ``"random"``: the paper's data: controls i.i.d. uniform within their bounds. With ``hold = k > 1`` each
+  drawn control is held for ``k`` steps (a new draw every ``k``-th step): the data of a world model with
+  ``frame_skip = k``, whose step sees one action per ``k`` env steps (its training windows subsample the
+  actions). With i.i.d. controls the ``k - 1`` unseen ones move the vehicle as much as the seen one, so the
+  model would learn a ``k`` times weaker effect of its action than a held action has at deployment.
 
 It acts from what the robot knows (``px, py, theta, v``), never from the heat.
 """
@@ -38,9 +42,15 @@ class UnicycleDemonstrator:
         goal_extent: float = 0.8,
         seed: int = 0,
         params: ThermalUnicycleParams = DEFAULT_PARAMS,
+        hold: int = 1,
     ):
         if mode not in DEMONSTRATOR_MODES:
             raise ValueError(f"mode must be one of {DEMONSTRATOR_MODES}, got {mode!r}")
+        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
+            raise ValueError(f"hold must be an int >= 1 (env steps per random control), got {hold!r}")
+        if hold > 1 and mode != "random":
+            raise ValueError(f"hold applies to the 'random' demonstrator only, not {mode!r}")
+        self.hold = hold
         if goal is not None and len(goal) != 2:
             raise ValueError(f"goal must be (x, y), got {goal!r}")
         self.mode = mode
@@ -62,6 +72,8 @@ class UnicycleDemonstrator:
         self.batch_size = batch_size
         self.noise = np.zeros((batch_size, 2))
         self.goals = self._draw_goals(batch_size)
+        self._held: np.ndarray | None = None
+        self._steps = 0
 
     def _draw_goals(self, n: int) -> np.ndarray:
         if self.fixed_goal is not None:
@@ -76,7 +88,10 @@ class UnicycleDemonstrator:
         if pos.shape[0] != self.batch_size:
             self.reset(batch_size=pos.shape[0])
         if self.mode == "random":
-            return self.rng.uniform(self.low, self.high, size=(pos.shape[0], 2))
+            if self._steps % self.hold == 0:
+                self._held = self.rng.uniform(self.low, self.high, size=(pos.shape[0], 2))
+            self._steps += 1
+            return self._held.copy()
         px, py, theta, v = pos.T
         if self.mode == "stay":
             omega = np.zeros_like(v)
