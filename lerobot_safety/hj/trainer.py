@@ -135,6 +135,12 @@ class HJTrainer:
         self.best_state: dict[str, Tensor] | None = None
 
     # ----------------------------------------------------------------------------------- imagination
+    @property
+    def stops_at_episode_ends(self) -> bool:
+        """Whether :meth:`imagine` ends rollouts at predicted episode ends (``stop_at_episode_end`` and a
+        ``continue_fn``)."""
+        return self.config.stop_at_episode_end and self.dynamics.continue_fn is not None
+
     def sample_start(self, batch_size: int) -> Tensor:
         """``[batch_size, D]`` start latents (uniform with replacement from the tensor, or the callable)."""
         if isinstance(self.start_states, Tensor):
@@ -187,7 +193,7 @@ class HJTrainer:
         if self.device.type == "cuda":
             devices = [self.device.index if self.device.index is not None else torch.cuda.current_device()]
         chunks: list[Transitions] = []
-        ends = self.config.stop_at_episode_end and self.dynamics.continue_fn is not None
+        ends = self.stops_at_episode_ends
         kept: list[Tensor] = []
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(rng_seed)

@@ -332,6 +332,11 @@ def _mlp(in_dim: int, layers: int, units: int) -> tuple[nn.Sequential, int]:
     return nn.Sequential(*modules), in_dim
 
 
+def _scalar_head(in_dim: int, units: int) -> nn.Sequential:
+    """``Linear -> LayerNorm -> SiLU -> Linear(1)``: the margin and continuation heads."""
+    return nn.Sequential(nn.Linear(in_dim, units), nn.LayerNorm(units), nn.SiLU(), nn.Linear(units, 1))
+
+
 class ImageNormalizer(nn.Module):
     """Per-channel ``(x - mean) / std`` of one image modality, with the inverse for decoded images."""
 
@@ -486,17 +491,9 @@ class RSSM(nn.Module):
             else:
                 self.decoders[m] = VectorDecoder(cfg.feature_dim, cfg.vector_dims[m], cfg.mlp_layers, cfg.mlp_units)
         margin_in = cfg.feature_dim if cfg.margin_input == "features" else cfg.stoch
-        self.margin_head = nn.Sequential(
-            nn.Linear(margin_in, cfg.margin_units), nn.LayerNorm(cfg.margin_units), nn.SiLU(),
-            nn.Linear(cfg.margin_units, 1),
-        )
+        self.margin_head = _scalar_head(margin_in, cfg.margin_units)
         # built last, and only when asked for: models without it keep their parameters and initialisation
-        self.continue_head = None
-        if cfg.continue_head:
-            self.continue_head = nn.Sequential(
-                nn.Linear(cfg.feature_dim, cfg.margin_units), nn.LayerNorm(cfg.margin_units), nn.SiLU(),
-                nn.Linear(cfg.margin_units, 1),
-            )
+        self.continue_head = _scalar_head(cfg.feature_dim, cfg.margin_units) if cfg.continue_head else None
 
     def _encoder_out_dim(self, modality: str) -> int:
         enc = self.encoders[modality]
@@ -804,7 +801,7 @@ class RSSM(nn.Module):
 
         ``terminal[B, T]`` (required with ``continue_head``, else ignored) marks the frames that follow the
         end of a terminated episode, i.e. pad frames whose prior the model imagined from the episode's last
-        real frame (:func:`continuation_targets`). The continuation loss then adds ``continue_loss`` and, per
+        real frame (:func:`lerobot_safety.data.episode_ends.ends_of_terminated_episodes`). The continuation loss then adds ``continue_loss`` and, per
         class present, ``continue_acc`` (real frames predicted to go on) and ``continue_end_recall``.
         """
         cfg = self.config

@@ -224,7 +224,7 @@ class HJFilterPolicy(PreTrainedPolicy):
             log["dropped_nonfinite"] = float(dropped)
             if transitions.num_transitions:
                 log["frac_imagined_unsafe"] = float((transitions.r < 0).float().mean())
-            if trainer.dynamics.continue_fn is not None and cfg.stop_at_episode_end:
+            if trainer.stops_at_episode_ends:
                 log["imagined_episode_ends"] = float(transitions.terminal.sum())
         self._train_calls += 1
         replay = trainer.buffer.sample(cfg.hj_batch_size, trainer.generator)
